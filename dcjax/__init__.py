@@ -1,0 +1,33 @@
+"""dcjax: a JAX-vectorised, differentiable multirotor simulator with actuation delays.
+
+Builds the model of "First Order Delay Compensation for Nonlinear Control Methods" (O'Connell,
+Caltech 2023, ch. 5): rigid body, X-quad mixer, sample-based first-order-plus-dead-time motors,
+transport delays as ring buffers in the scan carry, and the five controllers of its Table 5.2.
+
+Quick start::
+
+    import dcjax
+    veh = dcjax.crazyflie()
+    metrics = dcjax.simulate(veh, dcjax.comb_dc(veh), dcjax.figure_eight())
+    print(metrics.rmse)   # m
+"""
+
+from dcjax.controllers import (CONTROLLER_LABELS, CONTROLLER_NAMES, Controller, GainSet,
+                               casc_pid, comb_dc, controller, diff_flat, lead_times, mixer_dc,
+                               pos_dc)
+from dcjax.errors import DcjaxError
+from dcjax.simulate import (Metrics, SimConfig, Trace, check_delays, rollout, rollout_batch,
+                            rollout_trace, stack)
+from dcjax.api import simulate, simulate_trace
+from dcjax.trajectory import Trajectory, circle, figure_eight, hover, make_trajectory
+from dcjax.vehicle import Vehicle, crazyflie, intel_aero, make_vehicle
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CONTROLLER_LABELS", "CONTROLLER_NAMES", "Controller", "DcjaxError", "GainSet", "Metrics",
+    "SimConfig", "Trace", "Trajectory", "Vehicle", "casc_pid", "check_delays", "circle",
+    "comb_dc", "controller", "crazyflie", "diff_flat", "figure_eight", "hover", "intel_aero",
+    "lead_times", "make_trajectory", "make_vehicle", "mixer_dc", "pos_dc", "rollout",
+    "rollout_batch", "rollout_trace", "simulate", "simulate_trace", "stack",
+]

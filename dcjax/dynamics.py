@@ -1,0 +1,83 @@
+"""Rigid-body dynamics (5.1)-(5.2) and the integrators that advance them one physics step.
+
+State: p (world, m), v (world, m/s), q (unit quaternion body -> world, scalar-first), ω (body,
+rad/s). Input: collective thrust T (N, along body z) and body torque τ (N m).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from dcjax.rotation import body_z_axis, normalize, quat_multiply
+from dcjax.vehicle import GRAVITY, Vehicle
+
+
+@dataclasses.dataclass(frozen=True)
+class RigidBodyState:
+    pos: jax.Array
+    vel: jax.Array
+    quat: jax.Array
+    omega_b: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    RigidBodyState, data_fields=["pos", "vel", "quat", "omega_b"], meta_fields=[]
+)
+
+
+def aerodynamic_wrench(vehicle: Vehicle, state: RigidBodyState):
+    """f_A (world, N) and τ_A (body, N m) of (5.3): linear drag, zero by default (the chapter)."""
+    return -vehicle.drag_coeff * state.vel, jnp.zeros_like(state.omega_b)
+
+
+def rigid_body_deriv(vehicle: Vehicle, state: RigidBodyState, thrust, torque_b) -> RigidBodyState:
+    """Time derivative of the state: ṗ = v, v̇ = g + (T R e3 + f_A)/m, q̇ = ½ q ⊗ (0, ω),
+    J ω̇ = -ω × (J ω) + τ + τ_A (J diagonal)."""
+    f_aero, tau_aero = aerodynamic_wrench(vehicle, state)
+    gravity = jnp.zeros_like(state.vel).at[2].set(-GRAVITY)
+    acc = gravity + (thrust * body_z_axis(state.quat) + f_aero) / vehicle.mass
+    omega = state.omega_b
+    quat_dot = 0.5 * quat_multiply(state.quat, jnp.concatenate([jnp.zeros_like(omega[:1]), omega]))
+    j = vehicle.inertia
+    omega_dot = (torque_b + tau_aero - jnp.cross(omega, j * omega)) / j
+    return RigidBodyState(pos=state.vel, vel=acc, quat=quat_dot, omega_b=omega_dot)
+
+
+def _axpy(a, x: RigidBodyState, y: RigidBodyState) -> RigidBodyState:
+    return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
+
+
+def rk4_step(vehicle, state, wrench_at, dt) -> RigidBodyState:
+    """Classic RK4 over one step; `wrench_at(c)` gives (T, τ) at t0 + c·dt for c in {0, ½, 1}.
+
+    The rotors' thrust varies inside the step (the motor lag is solved exactly there), so the
+    stages see the true wrench at their own times and the scheme keeps fourth order.
+    """
+    w0, wm, w1 = wrench_at(0), wrench_at(1), wrench_at(2)
+    k1 = rigid_body_deriv(vehicle, state, *w0)
+    k2 = rigid_body_deriv(vehicle, _axpy(0.5 * dt, k1, state), *wm)
+    k3 = rigid_body_deriv(vehicle, _axpy(0.5 * dt, k2, state), *wm)
+    k4 = rigid_body_deriv(vehicle, _axpy(dt, k3, state), *w1)
+    incr = jax.tree.map(lambda a, b, c, d: (a + 2.0 * b + 2.0 * c + d) * (dt / 6.0), k1, k2, k3, k4)
+    new = jax.tree.map(jnp.add, state, incr)
+    return dataclasses.replace(new, quat=normalize(new.quat))
+
+
+def semi_implicit_euler_step(vehicle, state, wrench_at, dt) -> RigidBodyState:
+    """First-order symplectic Euler: ω and v first (with the mid-step wrench), then q by the
+    exact exponential map of the new ω, then p with the new v. Cheaper than RK4 by ~4x."""
+    thrust, torque_b = wrench_at(1)
+    deriv = rigid_body_deriv(vehicle, state, thrust, torque_b)
+    omega = state.omega_b + dt * deriv.omega_b
+    vel = state.vel + dt * deriv.vel
+    half = 0.5 * dt * omega
+    angle = jnp.sqrt(jnp.sum(half * half) + 1e-30)
+    dq = jnp.concatenate([jnp.cos(angle)[None], jnp.sin(angle) / angle * half])
+    quat = normalize(quat_multiply(state.quat, dq))
+    return RigidBodyState(pos=state.pos + dt * vel, vel=vel, quat=quat, omega_b=omega)
+
+
+INTEGRATORS = {"rk4": rk4_step, "semi_implicit_euler": semi_implicit_euler_step}

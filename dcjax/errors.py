@@ -1,0 +1,101 @@
+"""The one exception type dcjax raises for bad input, and the checks that raise it.
+
+Every boundary (constructors, config files, CLI flags) validates with these helpers so a
+message always names the parameter, the value it got and what is allowed.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from collections.abc import Iterable
+
+import numpy as np
+
+
+class DcjaxError(ValueError):
+    """Bad input to dcjax: the message names the parameter, its value and what is allowed."""
+
+
+def _as_float_array(name: str, value) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise DcjaxError(f"{name} must be a number or array of numbers, got {value!r}") from exc
+    return arr
+
+
+def check_finite(name: str, value) -> np.ndarray:
+    """Refuse NaN or inf anywhere in ``value``."""
+    if isinstance(value, bool):
+        raise DcjaxError(f"{name} must be a number, got the bool {value!r}")
+    arr = _as_float_array(name, value)
+    if not np.all(np.isfinite(arr)):
+        raise DcjaxError(f"{name} must be finite, got {value!r}")
+    return arr
+
+
+def check_positive(name: str, value, unit: str = "") -> np.ndarray:
+    """Finite and > 0 everywhere."""
+    arr = check_finite(name, value)
+    if not np.all(arr > 0):
+        raise DcjaxError(f"{name} must be > 0{(' ' + unit) if unit else ''}, got {value!r}")
+    return arr
+
+
+def check_nonnegative(name: str, value, unit: str = "") -> np.ndarray:
+    """Finite and >= 0 everywhere."""
+    arr = check_finite(name, value)
+    if not np.all(arr >= 0):
+        raise DcjaxError(f"{name} must be >= 0{(' ' + unit) if unit else ''}, got {value!r}")
+    return arr
+
+
+def check_range(name: str, value, low: float, high: float, unit: str = "") -> np.ndarray:
+    """Finite and within [low, high] everywhere."""
+    arr = check_finite(name, value)
+    if not np.all((arr >= low) & (arr <= high)):
+        raise DcjaxError(
+            f"{name} must lie in [{low:g}, {high:g}]{(' ' + unit) if unit else ''}, got {value!r}"
+        )
+    return arr
+
+
+def check_shape(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    arr = check_finite(name, value)
+    if arr.shape != shape:
+        raise DcjaxError(f"{name} must have shape {shape}, got shape {arr.shape}")
+    return arr
+
+
+def check_whole_multiple(name: str, period: float, step: float, step_name: str) -> int:
+    """Return period/step when it is a whole number; otherwise refuse (never round silently)."""
+    ratio = period / step
+    n = int(round(ratio))
+    if n < 1 or not math.isclose(ratio, n, rel_tol=1e-9, abs_tol=1e-9):
+        raise DcjaxError(
+            f"{name} = {period:g} s must be a whole number (>= 1) of {step_name} = {step:g} s; "
+            f"it is {ratio:g} of them"
+        )
+    return n
+
+
+def check_keys(where: str, given: Iterable[str], allowed: Iterable[str]) -> None:
+    """Refuse unknown keys, suggesting the closest allowed one."""
+    allowed = sorted(allowed)
+    for key in given:
+        if key not in allowed:
+            close = difflib.get_close_matches(key, allowed, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise DcjaxError(
+                f"unknown key {key!r} in {where}{hint} Allowed keys: {', '.join(allowed)}"
+            )
+
+
+def check_choice(name: str, value, choices: Iterable[str]) -> str:
+    choices = list(choices)
+    if not isinstance(value, str) or value not in choices:
+        close = difflib.get_close_matches(str(value), choices, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise DcjaxError(f"{name} must be one of {choices}, got {value!r}{hint}")
+    return value
