@@ -155,3 +155,11 @@ def max_rotor_thrust(vehicle: Vehicle):
 def hover_thrust(vehicle: Vehicle):
     """Collective thrust that holds hover, N."""
     return vehicle.mass * GRAVITY
+
+
+def scale_delays(vehicle: Vehicle, scale) -> Vehicle:
+    """The plant with every delay-like quantity multiplied by `scale` (SPEC §7.5): Δ_f, Δ_η and
+    the motor time constant 1/λ_η (so λ_η is divided by it)."""
+    return dataclasses.replace(vehicle, position_delay=vehicle.position_delay * scale,
+                               mixer_delay=vehicle.mixer_delay * scale,
+                               motor_gain=vehicle.motor_gain / scale)

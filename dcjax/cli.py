@@ -1,0 +1,122 @@
+"""The `dcjax` command line: reproduce, sweep, tune, bench.
+
+This module (with the test configuration) is the only place that changes global JAX config: it
+creates one CPU device per core (so sharded sweeps use every core) and turns on JAX's persistent
+compilation cache, both before JAX is first used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+def _configure_jax(devices: int | None, cache: bool) -> None:
+    import jax
+
+    n = devices or os.cpu_count() or 1
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except Exception:  # noqa: BLE001 - older JAX: fall back to the XLA flag
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                                   + f" --xla_force_host_platform_device_count={n}")
+    if cache:
+        cache_dir = os.environ.get("DCJAX_CACHE_DIR",
+                                   os.path.join(os.path.expanduser("~"), ".cache", "dcjax", "xla"))
+        jax.config.update("jax_compilation_cache_dir", cache_dir)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def _cmd_reproduce(args) -> int:
+    from dcjax.reproduce import reproduce
+    from dcjax.simulate import SimConfig
+
+    scales = tuple(float(s) for s in args.delay_scales.split(","))
+    _, _, table = reproduce(args.out, SimConfig(duration=args.duration), scales)
+    print()
+    print(table)
+    return 0
+
+
+def _cmd_sweep(args) -> int:
+    from dcjax.sweep import run_sweep_file
+
+    run_sweep_file(args.config, out_dir=args.out, resume=args.resume,
+                   progress=not args.no_progress, chunk_size=args.chunk_size)
+    return 0
+
+
+def _cmd_tune(args) -> int:
+    from dcjax.tune import run_tune_file
+
+    run_tune_file(args.config, out_dir=args.out, progress=not args.no_progress)
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    from dcjax.bench import run_bench
+
+    run_bench(quick=args.quick, out_file=args.out)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dcjax",
+        description="JAX-vectorised multirotor simulator with actuation delays and first-order "
+                    "delay compensation (O'Connell 2023, ch. 5).")
+    parser.add_argument("--devices", type=int, default=None,
+                        help="CPU devices to create (default: one per core)")
+    parser.add_argument("--no-cache", action="store_true",
+                        help="disable JAX's persistent compilation cache")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("reproduce", help="run the chapter's experiment and check its claims")
+    p.add_argument("--out", default="results/reproduce", help="output folder")
+    p.add_argument("--duration", type=float, default=10.0, help="rollout length, s")
+    p.add_argument("--delay-scales", default="1,2,3,4,5,6",
+                   help="comma-separated delay scales for claim 5")
+    p.set_defaults(func=_cmd_reproduce)
+
+    p = sub.add_parser("sweep", help="run a parameter sweep from a TOML config")
+    p.add_argument("config", help="sweep config (TOML); see README 'Sweep configs'")
+    p.add_argument("--out", default=None, help="output folder (default: results/<config name>)")
+    p.add_argument("--resume", action="store_true", help="finish an interrupted sweep")
+    p.add_argument("--chunk-size", type=int, default=None, help="rollouts per compiled call")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_sweep)
+
+    p = sub.add_parser("tune", help="tune the delay compensation by gradient descent")
+    p.add_argument("config", help="tune config (TOML); see README 'Tune configs'")
+    p.add_argument("--out", default=None, help="output folder (default: results/<config name>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_tune)
+
+    p = sub.add_parser("bench", help="measure rollout throughput")
+    p.add_argument("--quick", action="store_true", help="a subset that finishes in under a minute")
+    p.add_argument("--out", default="results/bench.json", help="JSON output file")
+    p.set_defaults(func=_cmd_bench)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.devices is not None and args.devices < 1:
+        parser.error(f"--devices must be >= 1, got {args.devices}")
+    _configure_jax(args.devices, cache=not args.no_cache)
+    from dcjax.errors import DcjaxError
+
+    try:
+        return args.func(args)
+    except DcjaxError as exc:
+        print(f"dcjax: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("dcjax: interrupted; finished chunks are saved (use --resume)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

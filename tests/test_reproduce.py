@@ -1,0 +1,66 @@
+"""`dcjax reproduce` end to end: files, schema, and claims computed from the numbers."""
+
+import json
+import os
+
+import pytest
+
+from dcjax.cli import main
+from dcjax.controllers import CONTROLLER_NAMES
+from dcjax.reproduce import evaluate_claims
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    assert main(["--no-cache", "reproduce", "--out", str(out), "--delay-scales", "1,3,6"]) == 0
+    return out
+
+
+def test_reproduce_writes_every_output(reproduced):
+    for name in ("results.json", "table.md", "fig_circle.png", "fig_figure8.png"):
+        assert (reproduced / name).stat().st_size > 0, name
+    with open(reproduced / "fig_circle.png", "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_results_schema_and_coverage(reproduced):
+    records = json.loads((reproduced / "results.json").read_text())
+    keys = {(r["vehicle"], r["trajectory"], r["controller"]) for r in records}
+    assert len(records) == len(keys) == 20
+    assert {k[0] for k in keys} == {"intel_aero", "crazyflie"}
+    assert {k[1] for k in keys} == {"circle", "figure8"}
+    assert {k[2] for k in keys} == set(CONTROLLER_NAMES)
+    for r in records:
+        assert 0 < r["rmse_m"] <= r["max_err_m"] < 1.0
+        assert not r["diverged"]
+
+
+def test_table_states_every_claim_and_matches_results(reproduced):
+    table = (reproduced / "table.md").read_text()
+    records = json.loads((reproduced / "results.json").read_text())
+    for i in range(1, 6):
+        assert f"**{i}." in table
+    pid = next(r for r in records if (r["vehicle"], r["trajectory"], r["controller"])
+               == ("intel_aero", "circle", "casc_pid"))
+    assert f"{pid['rmse_m'] * 100:.2f}" in table
+
+
+def test_claim_verdicts_follow_the_numbers():
+    """Synthetic numbers where claims 1-4 clearly hold, then where claim 3 fails."""
+    base = {"casc_pid": 0.10, "pos_dc": 0.020, "diff_flat": 0.030, "mixer_dc": 0.025,
+            "comb_dc": 0.010}
+    records = [{"vehicle": v, "trajectory": p, "controller": c,
+                "rmse_m": r * (1.5 if v == "intel_aero" else 1.0)}
+               for v in ("intel_aero", "crazyflie") for p in ("circle", "figure8")
+               for c, r in base.items()]
+    scaled = [{"vehicle": v, "trajectory": p, "controller": c, "delay_scale": s,
+               "rmse_m": 0.01 * s if c == "comb_dc" else 0.5, "diverged": c != "comb_dc" and s > 1}
+              for v in ("intel_aero", "crazyflie") for p in ("circle", "figure8")
+              for c in base for s in (1.0, 4.0)]
+    claims = evaluate_claims(records, scaled)
+    assert [c["verdict"] for c in claims] == ["holds"] * 5
+    for r in records:
+        if (r["vehicle"], r["trajectory"], r["controller"]) == ("crazyflie", "figure8", "pos_dc"):
+            r["rmse_m"] = 0.05
+    assert evaluate_claims(records, scaled)[2]["verdict"] == "does not hold"
