@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 
 
@@ -21,6 +22,12 @@ def _configure_jax(devices: int | None, cache: bool) -> None:
     except Exception:  # noqa: BLE001 - older JAX: fall back to the XLA flag
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
                                    + f" --xla_force_host_platform_device_count={n}")
+    coordinator = os.environ.get("DCJAX_COORDINATOR")
+    if coordinator:
+        # Multi-process sweeps: must come before anything touches the XLA backend.
+        jax.distributed.initialize(coordinator_address=coordinator,
+                                   num_processes=int(os.environ["DCJAX_NUM_PROCESSES"]),
+                                   process_id=int(os.environ["DCJAX_PROCESS_ID"]))
     if cache:
         cache_dir = os.environ.get("DCJAX_CACHE_DIR",
                                    os.path.join(os.path.expanduser("~"), ".cache", "dcjax", "xla"))
@@ -39,9 +46,17 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
-def _cmd_sweep(args) -> int:
-    from dcjax.sweep import run_sweep_file
+def _enable_x64_if_asked(dtype: str) -> None:
+    import jax
 
+    if dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+
+
+def _cmd_sweep(args) -> int:
+    from dcjax.sweep import load_sweep, run_sweep_file
+
+    _enable_x64_if_asked(load_sweep(args.config).config.dtype)
     run_sweep_file(args.config, out_dir=args.out, resume=args.resume,
                    progress=not args.no_progress, chunk_size=args.chunk_size)
     return 0
@@ -107,6 +122,11 @@ def main(argv=None) -> int:
         parser.error(f"--devices must be >= 1, got {args.devices}")
     _configure_jax(args.devices, cache=not args.no_cache)
     from dcjax.errors import DcjaxError
+
+    def _terminate(signum, _frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, _terminate)   # like Ctrl-C: finished chunks stay on disk
 
     try:
         return args.func(args)

@@ -108,17 +108,30 @@ def lead_times(ctrl: Controller):
     return tau_f, tau_eta
 
 
-def nominal_position_lag(vehicle: Vehicle, *, regulation_attitude: bool, mixer_compensates: bool,
-                         kq: float, include_hold_delay: bool = True):
+def position_lag(ctrl: Controller, motor_gain, position_hz: float, include_hold_delay=True):
     """Λ_f⁻¹ (xy, z), s: the lag the levels below the position loop leave uncompensated (SPEC §4).
 
     T_pos/2 is the mean delay of the position loop's zero-order hold; 1/λ_η the motor lag unless
     (5.17) compensates it; 2/K_q the regulation attitude loop's lag (its error decays at K_q/2).
+    Array-valued in `ctrl` and `motor_gain`, so a sweep computes it for a whole batch at once.
     """
-    hold = 0.5 / vehicle.position_hz if include_hold_delay else 0.0
-    motor = 0.0 if mixer_compensates else 1.0 / float(vehicle.motor_gain)
-    attitude = 2.0 / kq if regulation_attitude else 0.0
-    return hold + motor + attitude, hold + motor
+    hold = (0.5 / position_hz) if include_hold_delay else 0.0
+    motor = (1.0 - ctrl.mixer_dc) / motor_gain
+    attitude = (1.0 - ctrl.use_flatness) * 2.0 / ctrl.kq
+    return jnp.stack([hold + motor + attitude, hold + motor], axis=-1)
+
+
+def known_compensation(ctrl: Controller, vehicle: Vehicle, include_hold_delay=True) -> Controller:
+    """The compensator estimates set from the plant's delays (Λ_η, Δ_η, Δ_f equal the plant's;
+    Λ_f from `position_lag`): the nominal choice of SPEC §4, and what a sweep uses when the
+    compensators "know the delays"."""
+    lag = position_lag(ctrl, vehicle.motor_gain, vehicle.position_hz, include_hold_delay)
+    dtype = ctrl.kp.dtype
+    return dataclasses.replace(
+        ctrl, comp_lambda_f=(1.0 / lag).astype(dtype),
+        comp_delta_f=jnp.asarray(vehicle.position_delay, dtype),
+        comp_lambda_eta=jnp.asarray(vehicle.motor_gain, dtype),
+        comp_delta_eta=jnp.asarray(vehicle.mixer_delay, dtype))
 
 
 def make_controller(vehicle: Vehicle, *, position_integral: bool, use_flatness: bool, pos_dc: bool,
@@ -135,24 +148,21 @@ def make_controller(vehicle: Vehicle, *, position_integral: bool, use_flatness: 
     if torque_rate_tau is None:
         torque_rate_tau = 0.5 / vehicle.position_hz
     check_nonnegative("torque_rate_tau", torque_rate_tau, "s")
-    lag_xy, lag_z = nominal_position_lag(vehicle, regulation_attitude=not use_flatness,
-                                         mixer_compensates=mixer_dc, kq=g.kq,
-                                         include_hold_delay=include_hold_delay)
-    if lag_xy <= 0 or lag_z <= 0:
+    if not include_hold_delay and use_flatness and mixer_dc:
         raise DcjaxError("the nominal position-level lag is zero (hold delay off and every lag "
-                         "compensated below): set include_hold_delay=True or pass comp values")
+                         "compensated below): set include_hold_delay=True")
     j = vehicle.inertia
     regulation = 0.0 if use_flatness else 1.0
     a = lambda x: jnp.asarray(x, dtype=dtype)  # noqa: E731
-    return Controller(
+    ctrl = Controller(
         kp=a(g.kp), kv=a(g.kv), ki=a(g.ki if position_integral else 0.0), kq=a(g.kq),
         k_omega=a(g.k_omega_per_j * j), ki_omega=a(regulation * g.ki_omega_per_j * j),
         kd_omega=a(regulation * g.kd_omega_per_j * j), use_flatness=a(float(use_flatness)),
         pos_dc=a(float(pos_dc)), mixer_dc=a(float(mixer_dc)),
-        comp_lambda_f=a([1.0 / lag_xy, 1.0 / lag_z]), comp_delta_f=a(vehicle.position_delay),
-        comp_lambda_eta=a(vehicle.motor_gain), comp_delta_eta=a(vehicle.mixer_delay),
-        force_rate_tau=a(force_rate_tau), torque_rate_tau=a(torque_rate_tau),
+        comp_lambda_f=a([1.0, 1.0]), comp_delta_f=a(0.0), comp_lambda_eta=a(1.0),
+        comp_delta_eta=a(0.0), force_rate_tau=a(force_rate_tau), torque_rate_tau=a(torque_rate_tau),
     )
+    return known_compensation(ctrl, vehicle, include_hold_delay)
 
 
 def casc_pid(vehicle: Vehicle, **kw) -> Controller:

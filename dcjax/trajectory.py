@@ -85,16 +85,39 @@ def hover(position=(0.0, 0.0, 1.0), yaw=0.0, dtype=jnp.float32) -> Trajectory:
                            dtype=dtype)
 
 
-def circle(radius=1.0, period=2.6, altitude=1.0, dtype=jnp.float32) -> Trajectory:
-    """Horizontal circle of radius m and period s at constant altitude m (constant thrust).
+def circle_leaves(radius, period, altitude) -> dict:
+    """Leaves of horizontal circles (NumPy, broadcast over any batch shape of the inputs).
 
-    Starts at (radius, 0, altitude) flying counter-clockwise; yaw 0.
+    p_d = (r cos ωt, r sin ωt, z0): starts at (r, 0, z0) flying counter-clockwise; yaw 0.
     """
+    radius, period, altitude = np.broadcast_arrays(*(np.asarray(x, np.float64)
+                                                     for x in (radius, period, altitude)))
+    w = 2.0 * np.pi / period
+    zero, one = np.zeros_like(w), np.ones_like(w)
+    return dict(center=np.stack([zero, zero, altitude], -1),
+                amplitude=np.stack([radius, radius, zero], -1), omega=np.stack([w, w, zero], -1),
+                phase=np.stack([one * (np.pi / 2), zero, zero], -1),
+                yaw=np.stack([zero, zero, zero, zero], -1))
+
+
+def figure_eight_leaves(width, height, period, altitude) -> dict:
+    """Leaves of figure-∞ paths p_d = (A sin ωt, 0, z0 + B sin 2ωt) (NumPy, broadcast)."""
+    width, height, period, altitude = np.broadcast_arrays(
+        *(np.asarray(x, np.float64) for x in (width, height, period, altitude)))
+    w = 2.0 * np.pi / period
+    zero = np.zeros_like(w)
+    return dict(center=np.stack([zero, zero, altitude], -1),
+                amplitude=np.stack([width, zero, height], -1),
+                omega=np.stack([w, zero, 2.0 * w], -1), phase=np.stack([zero, zero, zero], -1),
+                yaw=np.stack([zero, zero, zero, zero], -1))
+
+
+def circle(radius=1.0, period=2.6, altitude=1.0, dtype=jnp.float32) -> Trajectory:
+    """Horizontal circle of radius m and period s at constant altitude m (constant thrust)."""
     check_positive("radius", radius, "m")
     check_positive("period", period, "s")
-    w = 2.0 * math.pi / float(period)
-    return make_trajectory(center=(0.0, 0.0, altitude), amplitude=(radius, radius, 0.0),
-                           omega=(w, w, 0.0), phase=(math.pi / 2, 0.0, 0.0), dtype=dtype)
+    check_finite("altitude", altitude)
+    return make_trajectory(**circle_leaves(radius, period, altitude), dtype=dtype)
 
 
 def figure_eight(width=1.0, height=0.35, period=4.2, altitude=1.0, dtype=jnp.float32) -> Trajectory:
@@ -105,9 +128,8 @@ def figure_eight(width=1.0, height=0.35, period=4.2, altitude=1.0, dtype=jnp.flo
     check_positive("width", width, "m")
     check_nonnegative("height", height, "m")
     check_positive("period", period, "s")
-    w = 2.0 * math.pi / float(period)
-    return make_trajectory(center=(0.0, 0.0, altitude), amplitude=(width, 0.0, height),
-                           omega=(w, 0.0, 2.0 * w), phase=(0.0, 0.0, 0.0), dtype=dtype)
+    check_finite("altitude", altitude)
+    return make_trajectory(**figure_eight_leaves(width, height, period, altitude), dtype=dtype)
 
 
 def _sinusoid_derivative(amplitude, omega, phase, t, order: int):
