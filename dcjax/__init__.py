@@ -16,7 +16,7 @@ from dcjax.controllers import (CONTROLLER_LABELS, CONTROLLER_NAMES, Controller, 
                                casc_pid, comb_dc, controller, diff_flat, lead_times, mixer_dc,
                                pos_dc)
 from dcjax.errors import DcjaxError
-from dcjax.simulate import (Metrics, SimConfig, Trace, check_delays, rollout, rollout_batch,
+from dcjax.closed_loop import (Metrics, SimConfig, Trace, check_delays, rollout, rollout_batch,
                             rollout_trace, stack)
 from dcjax.api import simulate, simulate_trace
 from dcjax.trajectory import Trajectory, circle, figure_eight, hover, make_trajectory

@@ -1,4 +1,4 @@
-"""Validated, jitted entry points for one rollout (the friendly face of `dcjax.simulate`)."""
+"""Validated, jitted entry points for one rollout (the friendly face of `dcjax.closed_loop`)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import jax
 
 from dcjax.controllers import Controller
 from dcjax.errors import DcjaxError
-from dcjax.simulate import Metrics, SimConfig, Trace, check_delays, rollout, rollout_trace
+from dcjax.closed_loop import Metrics, SimConfig, Trace, check_delays, rollout, rollout_trace
 from dcjax.trajectory import Trajectory, peak_thrust_to_weight
 from dcjax.vehicle import Vehicle
 
@@ -40,7 +40,7 @@ def _validate(vehicle, ctrl, traj, config):
     if not isinstance(config, SimConfig):
         raise DcjaxError(f"config must be a dcjax.SimConfig, got {type(config).__name__}")
     check_delays(vehicle, config)
-    from dcjax.simulate import loop_structure
+    from dcjax.closed_loop import loop_structure
 
     loop_structure(vehicle, config)
 

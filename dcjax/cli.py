@@ -37,7 +37,7 @@ def _configure_jax(devices: int | None, cache: bool) -> None:
 
 def _cmd_reproduce(args) -> int:
     from dcjax.reproduce import reproduce
-    from dcjax.simulate import SimConfig
+    from dcjax.closed_loop import SimConfig
 
     scales = tuple(float(s) for s in args.delay_scales.split(","))
     _, _, table = reproduce(args.out, SimConfig(duration=args.duration), scales)

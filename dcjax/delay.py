@@ -1,11 +1,16 @@
 """Transport delays as fixed-capacity ring buffers that live in the scan carry (SPEC §3).
 
-The capacity is static (it sets the buffer's shape); the delay in ticks is a traced value, so a
-vmap over delays never recompiles. Slot `index % capacity` holds the value pushed at tick
-`index`; reading at lag d returns the value pushed d ticks ago. A fractional d interpolates
-linearly between the two neighbouring taps, with weights w_slot = max(0, 1 - |lag_slot - d|):
-exact at whole ticks, continuous and differentiable in d in between, and free of gathers (a
-weighted sum over the buffer), which keeps it cheap under vmap.
+A delayed signal here is always sample-and-hold: its producer loop pushes one sample per tick,
+and a faster consumer loop reads it `delay` of its own ticks late. The buffer stores samples at
+the producer's rate (the rate the signal really changes), so it is short and written rarely;
+the read maps the consumer's tick back to producer slots. With r consumer ticks per producer
+tick, the held signal at consumer tick k is sample floor(k / r); delayed by d = n + f consumer
+ticks (n whole, 0 <= f < 1) it reads (1 - f)·held(k - n) + f·held(k - n - 1): exact at whole
+ticks, and in between a linear interpolation that keeps d continuous and differentiable.
+
+The capacity is static (it sets the buffer's shape); the delay is traced, so a vmap over delays
+never recompiles. The read is a one-hot weighted sum over the buffer, not a gather, which keeps
+it cheap under vmap.
 """
 
 from __future__ import annotations
@@ -13,26 +18,42 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 
+def max_delay_ticks(capacity: int, ticks_per_slot: int = 1) -> int:
+    """The longest delay, in consumer ticks, that a buffer of `capacity` producer slots holds."""
+    return (capacity - 1) * ticks_per_slot - 1
+
+
+def split_delay(delay_ticks):
+    """(n, f): whole and fractional consumer ticks of a delay (computed once per rollout)."""
+    whole = jnp.floor(delay_ticks)
+    return whole.astype(jnp.int32), delay_ticks - whole
+
+
 def delay_line_prefill(history, capacity: int):
-    """A buffer whose slots hold `history[lag]` for lags 0..capacity-1 before tick 0 is pushed.
+    """A buffer whose slots hold `history[lag]` for producer lags 0..capacity-1 before tick 0.
 
     Args:
-        history: (capacity, width), history[k] = the signal k ticks before time 0 (history[0] is
-            overwritten by the first push).
+        history: (capacity, width), history[k] = the sample k producer ticks before time 0
+            (history[0] is overwritten by the first push).
     """
     slots = jnp.arange(capacity)
-    lag_of_slot = (-slots) % capacity     # slot s holds the value from tick -lag before index 0
-    return history[lag_of_slot]
+    return history[(-slots) % capacity]
 
 
-def delay_line_push(buffer, index, value):
-    """Write `value` (width,) as tick `index` (an unbatched int)."""
-    return buffer.at[index % buffer.shape[0]].set(value)
+def delay_line_push(buffer, producer_tick, value):
+    """Write `value` (width,) as the sample of producer tick `producer_tick` (unbatched int)."""
+    return buffer.at[producer_tick % buffer.shape[0]].set(value)
 
 
-def delay_line_read(buffer, index, delay_ticks):
-    """The value pushed `delay_ticks` ticks before tick `index` (0 <= delay_ticks <= capacity-1)."""
+def delay_line_read(buffer, consumer_tick, delay, ticks_per_slot: int = 1):
+    """The held signal `delay` = (n, f) consumer ticks before `consumer_tick` (see module doc).
+
+    Valid for n + f <= max_delay_ticks(capacity, ticks_per_slot).
+    """
+    whole, frac = delay
     capacity = buffer.shape[0]
-    lag = ((index - jnp.arange(capacity)) % capacity).astype(buffer.dtype)
-    weights = jnp.maximum(0.0, 1.0 - jnp.abs(lag - delay_ticks))
+    newer = ((consumer_tick - whole) // ticks_per_slot) % capacity
+    older = ((consumer_tick - whole - 1) // ticks_per_slot) % capacity
+    slots = jnp.arange(capacity)
+    weights = ((1.0 - frac) * (slots == newer) + frac * (slots == older)).astype(buffer.dtype)
     return weights @ buffer

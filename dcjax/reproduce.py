@@ -14,7 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from dcjax.controllers import CONTROLLER_LABELS, CONTROLLER_NAMES, controller
-from dcjax.simulate import SimConfig, check_delays, rollout, rollout_trace, stack
+from dcjax.closed_loop import (SimConfig, capacities_for, check_delays, rollout, rollout_trace,
+                            stack)
 from dcjax.trajectory import circle, figure_eight
 from dcjax.vehicle import PRESETS, max_rotor_thrust, scale_delays
 
@@ -70,6 +71,8 @@ def run_delay_scales(config: SimConfig, scales=DEFAULT_DELAY_SCALES, progress=pr
     out = []
     for vname in VEHICLE_NAMES:
         base = PRESETS[vname]()
+        top = scale_delays(base, max(scales))
+        config = capacities_for(base, config, float(top.position_delay), float(top.mixer_delay))
         combos = [(s, p, c) for s in scales for p in TRAJECTORY_NAMES for c in CONTROLLER_NAMES]
         plants = [scale_delays(base, s) for s, _, _ in combos]
         t0 = time.perf_counter()

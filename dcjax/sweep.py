@@ -25,9 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcjax.controllers import CONTROLLER_NAMES, Controller, controller, known_compensation
+from dcjax.controllers import CONTROLLER_NAMES, controller, known_compensation
 from dcjax.errors import DcjaxError, check_choice, check_keys
-from dcjax.simulate import SimConfig, check_delays, loop_structure, rollout
+from dcjax.closed_loop import SimConfig, capacities_for, check_delays, loop_structure, rollout
 from dcjax.trajectory import Trajectory, circle_leaves, figure_eight_leaves, peak_thrust_to_weight
 from dcjax.vehicle import PRESETS, Vehicle
 
@@ -213,18 +213,14 @@ def parse_sweep(raw: dict, name: str = "sweep") -> SweepSpec:
 def _sim_config(vehicles, points, sim_kw) -> SimConfig:
     """SimConfig with ring buffers sized for the longest delay in the sweep (static: one value
     for the whole sweep, so it never recompiles between chunks)."""
-    base = SimConfig(**sim_kw)
+    config = SimConfig(**sim_kw)
     scale = float(np.max(points.get("delay_scale", [1.0])))
-    cap_f, cap_eta = base.position_delay_capacity, base.mixer_delay_capacity
     for vname in vehicles:
         veh = PRESETS[vname]()
-        loops = loop_structure(veh, base)
-        dt_att = base.dt * loops.steps_per_attitude
         d_f = float(np.max(points.get("position_delay", [float(veh.position_delay)]))) * scale
         d_eta = float(np.max(points.get("mixer_delay", [float(veh.mixer_delay)]))) * scale
-        cap_f = max(cap_f, int(math.ceil(d_f / dt_att - 1e-9)) + 2)
-        cap_eta = max(cap_eta, int(math.ceil(d_eta / base.dt - 1e-9)) + 2)
-    return dataclasses.replace(base, position_delay_capacity=cap_f, mixer_delay_capacity=cap_eta)
+        config = capacities_for(veh, config, d_f, d_eta)
+    return config
 
 
 def load_sweep(path: str) -> SweepSpec:

@@ -132,15 +132,20 @@ def figure_eight(width=1.0, height=0.35, period=4.2, altitude=1.0, dtype=jnp.flo
     return make_trajectory(**figure_eight_leaves(width, height, period, altitude), dtype=dtype)
 
 
-def _sinusoid_derivative(amplitude, omega, phase, t, order: int):
-    return amplitude * omega**order * jnp.sin(omega * t + phase + order * (math.pi / 2))
+def _sinusoid_derivatives(amplitude, omega, phase, t, orders: int):
+    """A ω^k sin(ωt + φ + kπ/2) for k < orders: sin(x + kπ/2) cycles through sin, cos, -sin,
+    -cos, so one sin and one cos serve every order (the position loop's main cost)."""
+    x = omega * t + phase
+    s, c = jnp.sin(x), jnp.cos(x)
+    cycle = (s, c, -s, -c)
+    return [amplitude * omega**k * cycle[k % 4] for k in range(orders)]
 
 
 def evaluate(traj: Trajectory, t) -> Reference:
     """The reference and its derivatives at time t (s, scalar)."""
-    d = [_sinusoid_derivative(traj.amplitude, traj.omega, traj.phase, t, k) for k in range(5)]
+    d = _sinusoid_derivatives(traj.amplitude, traj.omega, traj.phase, t, 5)
     yo, ya, yw, yp = traj.yaw[0], traj.yaw[1], traj.yaw[2], traj.yaw[3]
-    y = [_sinusoid_derivative(ya, yw, yp, t, k) for k in range(3)]
+    y = _sinusoid_derivatives(ya, yw, yp, t, 3)
     return Reference(pos=traj.center + d[0], vel=d[1], acc=d[2], jerk=d[3], snap=d[4],
                      yaw=yo + y[0], yaw_rate=y[1], yaw_acc=y[2])
 

@@ -8,7 +8,7 @@ import pytest
 import dcjax
 from dcjax import (CONTROLLER_NAMES, SimConfig, circle, controller, crazyflie, figure_eight,
                    hover, intel_aero, rollout, rollout_batch, stack)
-from dcjax.simulate import _batch
+from dcjax.closed_loop import _batch, capacities_for
 
 VEHICLES = {"intel_aero": intel_aero, "crazyflie": crazyflie}
 PATHS = {"circle": circle, "figure8": figure_eight}
@@ -123,6 +123,7 @@ def test_longer_delays_hurt_uncompensated_control():
 
 def test_divergence_is_flagged_with_time():
     veh = crazyflie(position_delay=0.09, mixer_delay=0.02, motor_gain=4.0)
-    m = dcjax.simulate(veh, controller("casc_pid", veh), circle(), SimConfig())
+    cfg = capacities_for(veh, SimConfig(), 0.09, 0.02)
+    m = dcjax.simulate(veh, controller("casc_pid", veh), circle(), cfg)
     assert bool(m.diverged)
     assert 0.0 < float(m.diverged_at) <= 10.0

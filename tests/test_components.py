@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from dcjax import circle, crazyflie, figure_eight, intel_aero, make_trajectory
-from dcjax.delay import delay_line_prefill, delay_line_push, delay_line_read
+from dcjax.delay import delay_line_prefill, delay_line_push, delay_line_read, split_delay
 from dcjax.flatness import flat_outputs
 from dcjax.motors import motor_response
 from dcjax.rotation import attitude_error, hat, quat_to_rotation, rotation_to_quat, vee
-from dcjax.simulate import reference_rotor_thrusts
+from dcjax.closed_loop import reference_rotor_thrusts
 from dcjax.trajectory import evaluate, position
 from dcjax.vehicle import GRAVITY, allocation_inverse, allocation_matrix
 
@@ -24,14 +24,14 @@ def _run_delay_line(signal, delay, capacity=16):
     def body(buf, xs):
         i, x = xs
         buf = delay_line_push(buf, i, x)
-        return buf, delay_line_read(buf, i, delay)
+        return buf, delay_line_read(buf, i, split_delay(delay))
 
     buf0 = jnp.zeros((capacity, signal.shape[1]), F64)
     n = signal.shape[0]
     return jax.lax.scan(body, buf0, (jnp.arange(n), signal))[1]
 
 
-@pytest.mark.parametrize("d", [0, 1, 3, 7, 15])
+@pytest.mark.parametrize("d", [0, 1, 3, 7, 14])
 def test_delay_line_delays_impulse_by_exactly_d_ticks(d):
     signal = jnp.zeros((40, 2), F64).at[5].set(jnp.array([1.0, -2.0]))
     out = np.asarray(_run_delay_line(signal, jnp.asarray(float(d), F64)))
@@ -47,14 +47,32 @@ def test_fractional_delay_interpolates_neighbouring_taps():
     assert np.sum(out) == pytest.approx(1.0)
 
 
+@pytest.mark.parametrize("d", [0.0, 1.0, 2.5, 4.0, 6.75])
+def test_slow_producer_fast_consumer_matches_per_tick_buffer(d):
+    """A buffer at the producer's rate (3 consumer ticks per sample) reads exactly what a
+    buffer written every consumer tick with the held value reads."""
+    n, r = 60, 3
+    samples = jnp.asarray(np.random.default_rng(0).normal(size=(n // r, 2)))
+    held = jnp.repeat(samples, r, axis=0)
+    per_tick = _run_delay_line(held, jnp.asarray(d, F64))
+
+    def body(buf, k):
+        buf = jax.lax.cond(k % r == 0, lambda b: delay_line_push(b, k // r, samples[k // r]),
+                           lambda b: b, buf)
+        return buf, delay_line_read(buf, k, split_delay(jnp.asarray(d, F64)), r)
+
+    slow = jax.lax.scan(body, jnp.zeros((5, 2), F64), jnp.arange(n))[1]
+    np.testing.assert_allclose(slow, per_tick, atol=1e-12)
+
+
 def test_delay_line_prefill_returns_history():
     cap = 8
     history = jnp.arange(cap, dtype=F64)[:, None] * 10.0     # value 10·lag
     buf = delay_line_prefill(history, cap)
     buf = delay_line_push(buf, 0, jnp.array([-1.0], F64))
     for lag in range(1, cap):
-        assert float(delay_line_read(buf, 0, jnp.asarray(float(lag), F64))[0]) == 10.0 * lag
-    assert float(delay_line_read(buf, 0, jnp.asarray(0.0, F64))[0]) == -1.0
+        assert float(delay_line_read(buf, 0, split_delay(jnp.asarray(float(lag), F64)))[0]) == 10.0 * lag
+    assert float(delay_line_read(buf, 0, split_delay(jnp.asarray(0.0, F64)))[0]) == -1.0
 
 
 @pytest.mark.parametrize("make", [intel_aero, crazyflie])
@@ -68,7 +86,7 @@ def test_actuator_step_response_is_first_order_after_dead_time(make):
     def body(carry, i):
         buf, eta = carry
         buf = delay_line_push(buf, i, jnp.ones(4, F64))     # step to 1 N at t = 0
-        u = delay_line_read(buf, i, delay_steps)
+        u = delay_line_read(buf, i, split_delay(jnp.asarray(delay_steps, F64)))
         eta = motor_response(eta, u, decay)
         return (buf, eta), eta
 

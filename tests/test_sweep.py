@@ -16,7 +16,7 @@ import pytest
 import dcjax
 from dcjax.controllers import controller, known_compensation
 from dcjax.errors import DcjaxError
-from dcjax.simulate import SimConfig, rollout
+from dcjax.closed_loop import SimConfig, rollout
 from dcjax.sweep import load_sweep, parse_sweep, plan_chunks, run_sweep
 
 # The sweep builds its float32 inputs vectorised (e.g. Δ_f·scale in one array op), the single

@@ -21,7 +21,8 @@ import numpy as np
 
 from dcjax.attitude import AttitudeCommand, attitude_control
 from dcjax.controllers import Controller
-from dcjax.delay import delay_line_prefill, delay_line_push, delay_line_read
+from dcjax.delay import (delay_line_prefill, delay_line_push, delay_line_read, max_delay_ticks,
+                         split_delay)
 from dcjax.dynamics import INTEGRATORS, RigidBodyState
 from dcjax.errors import DcjaxError, check_choice, check_positive, check_whole_multiple
 from dcjax.flatness import flat_outputs
@@ -43,8 +44,10 @@ class SimConfig:
         dt: physics step, s; every loop period must be a whole number of steps.
         integrator: "rk4" (default, fourth order) or "semi_implicit_euler".
         dtype: "float32" (default, for throughput) or "float64".
-        position_delay_capacity: ring-buffer slots for Δ_f, in attitude ticks.
-        mixer_delay_capacity: ring-buffer slots for Δ_η, in physics steps.
+        position_delay_capacity: ring-buffer slots for Δ_f, in position-loop samples; holds
+            delays up to (capacity - 1)·(attitude ticks per position tick) - 1 attitude ticks.
+        mixer_delay_capacity: ring-buffer slots for Δ_η, in mixer samples; holds delays up to
+            (capacity - 1)·(physics steps per mixer tick) - 1 physics steps.
         divergence_bound: a rollout whose error exceeds this (m), or is non-finite, is diverged.
         unroll_inner: unroll the mixer-tick and physics-step scans (faster on CPU).
     """
@@ -53,8 +56,8 @@ class SimConfig:
     dt: float = 1e-3
     integrator: str = "rk4"
     dtype: str = "float32"
-    position_delay_capacity: int = 48
-    mixer_delay_capacity: int = 24
+    position_delay_capacity: int = 8
+    mixer_delay_capacity: int = 8
     divergence_bound: float = 1.0
     unroll_inner: bool = True
 
@@ -156,11 +159,9 @@ class Carry:
     position_state: PositionState
     rate_state: RateState
     mixer_state: MixerState
-    packet: jax.Array            # position loop's held output
     command: AttitudeCommand     # attitude loop's held output
-    u: jax.Array                 # mixer's held output
-    force_line: jax.Array        # Δ_f ring buffer (attitude ticks × packet)
-    motor_line: jax.Array        # Δ_η ring buffer (physics steps × 4)
+    force_line: jax.Array        # Δ_f ring buffer: position-loop packets (its held output)
+    motor_line: jax.Array        # Δ_η ring buffer: mixer commands u (its held output)
     sum_sq: jax.Array
     max_sq: jax.Array
     diverged_at: jax.Array
@@ -225,18 +226,20 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
     eta_max = max_rotor_thrust(vehicle)
     decay_half = jnp.exp(-vehicle.motor_gain * (0.5 * dt))
     decays = (jnp.ones_like(decay_half), decay_half, decay_half * decay_half)
-    # Delays in ticks of the consumer; clamped so a traced value can never index past the
-    # buffer (the boundary `check_delays` refuses such values with a clear error).
-    delay_f = jnp.clip(vehicle.position_delay / dt_att, 0.0, cap_f - 1)
-    delay_eta = jnp.clip(vehicle.mixer_delay / dt, 0.0, cap_eta - 1)
+    # Delays in ticks of the consumer (attitude ticks for Δ_f, physics steps for Δ_η), clamped
+    # so a traced value can never read past the buffer (the boundary `check_delays` refuses
+    # such values with a clear error).
+    max_f = max_delay_ticks(cap_f, loops.attitudes_per_position)
+    max_eta = max_delay_ticks(cap_eta, loops.steps_per_mixer)
+    delay_f = split_delay(jnp.clip(vehicle.position_delay / dt_att, 0.0, max_f))
+    delay_eta = split_delay(jnp.clip(vehicle.mixer_delay / dt, 0.0, max_eta))
 
-    # Initial state: exactly on the reference, delay lines filled with its past.
-    lags_f = jnp.arange(cap_f)
-    hold_f = ((-lags_f) // loops.attitudes_per_position).astype(dtype) * dt_pos
-    history_f = jax.vmap(lambda t: reference_packet(vehicle, ctrl, traj, t, dt_pos))(hold_f)
-    lags_eta = jnp.arange(cap_eta)
-    hold_eta = ((-lags_eta) // loops.steps_per_mixer).astype(dtype) * dt_mix
-    history_eta = jax.vmap(lambda t: reference_rotor_thrusts(vehicle, traj, t))(hold_eta)
+    # Initial state: exactly on the reference, delay lines filled with its past samples.
+    sample_times_f = -jnp.arange(cap_f).astype(dtype) * dt_pos
+    history_f = jax.vmap(lambda t: reference_packet(vehicle, ctrl, traj, t, dt_pos))(
+        sample_times_f)
+    sample_times_eta = -jnp.arange(cap_eta).astype(dtype) * dt_mix
+    history_eta = jax.vmap(lambda t: reference_rotor_thrusts(vehicle, traj, t))(sample_times_eta)
     zero = jnp.zeros((), dtype)
     body0 = reference_body_state(traj, zero)
     f0, f_prev = reference_force(vehicle, traj, zero), reference_force(vehicle, traj, -dt_pos)
@@ -249,7 +252,7 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
         rate_state=RateState(integral=jnp.zeros(3, dtype),
                              prev_err=(1.0 - ctrl.use_flatness) * body0.omega_b),
         mixer_state=MixerState(prev_torque=wrench0[1:], torque_rate=jnp.zeros(3, dtype)),
-        packet=history_f[0], command=attitude_control(history_f[0], body0), u=u0,
+        command=attitude_control(history_f[0], body0),
         force_line=delay_line_prefill(history_f, cap_f),
         motor_line=delay_line_prefill(history_eta, cap_eta),
         sum_sq=zero, max_sq=zero, diverged_at=-jnp.ones((), dtype),
@@ -259,8 +262,7 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
     bound_sq = config.divergence_bound**2
 
     def physics_step(c: Carry, _):
-        line = delay_line_push(c.motor_line, c.step, c.u)
-        u_delayed = delay_line_read(line, c.step, delay_eta)
+        u_delayed = delay_line_read(c.motor_line, c.step, delay_eta, loops.steps_per_mixer)
 
         def wrench_at(stage):
             w = matvec(alloc, motor_response(c.eta, u_delayed, decays[stage]))
@@ -274,7 +276,7 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
         sq = jnp.sum((body.pos - p_d) ** 2)
         bad = ~(sq <= bound_sq)        # also true for NaN
         diverged_at = jnp.where((c.diverged_at < 0) & bad, t, c.diverged_at)
-        c = dataclasses.replace(c, body=body, eta=eta, motor_line=line, sum_sq=c.sum_sq + sq,
+        c = dataclasses.replace(c, body=body, eta=eta, sum_sq=c.sum_sq + sq,
                                 max_sq=jnp.maximum(c.max_sq, sq), diverged_at=diverged_at,
                                 step=step)
         out = (Trace(t=t, pos=body.pos, pos_d=p_d, vel=body.vel, quat=body.quat, eta=eta,
@@ -286,15 +288,15 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
                                           dt_mix)
         u, mixer_state = mix(ctrl, c.command, c.body.quat, torque, alloc_inv, eta_max,
                              c.mixer_state, dt_mix)
-        c = dataclasses.replace(c, u=u, rate_state=rate_state, mixer_state=mixer_state)
+        line = delay_line_push(c.motor_line, c.step // loops.steps_per_mixer, u)
+        c = dataclasses.replace(c, motor_line=line, rate_state=rate_state, mixer_state=mixer_state)
         return jax.lax.scan(physics_step, c, length=loops.steps_per_mixer,
                             unroll=config.unroll_inner)
 
     def attitude_tick(c: Carry, _):
-        tick = c.step // loops.steps_per_attitude
-        line = delay_line_push(c.force_line, tick, c.packet)
-        packet = delay_line_read(line, tick, delay_f)
-        c = dataclasses.replace(c, force_line=line, command=attitude_control(packet, c.body))
+        packet = delay_line_read(c.force_line, c.step // loops.steps_per_attitude, delay_f,
+                                 loops.attitudes_per_position)
+        c = dataclasses.replace(c, command=attitude_control(packet, c.body))
         return jax.lax.scan(mixer_tick, c, length=loops.mixers_per_attitude,
                             unroll=config.unroll_inner)
 
@@ -302,7 +304,8 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
         t = c.step.astype(dtype) * dt
         packet, position_state = position_control(vehicle, ctrl, evaluate(traj, t), c.body,
                                                   c.position_state, dt_pos)
-        c = dataclasses.replace(c, packet=packet, position_state=position_state)
+        line = delay_line_push(c.force_line, c.step // loops.steps_per_position, packet)
+        c = dataclasses.replace(c, force_line=line, position_state=position_state)
         return jax.lax.scan(attitude_tick, c, length=loops.attitudes_per_position)
 
     carry, trace = jax.lax.scan(position_tick, carry, length=loops.position_ticks)
@@ -338,20 +341,36 @@ def check_delays(vehicle: Vehicle, config: SimConfig) -> None:
     """Refuse plant delays (possibly batched) that do not fit the ring buffers' capacity."""
     loops = loop_structure(vehicle, config)
     dt_att = config.dt * loops.steps_per_attitude
-    checks = (("position_delay", vehicle.position_delay, dt_att, config.position_delay_capacity,
-               "position_delay_capacity", "attitude ticks"),
-              ("mixer_delay", vehicle.mixer_delay, config.dt, config.mixer_delay_capacity,
-               "mixer_delay_capacity", "physics steps"))
-    for name, value, tick, cap, cap_name, unit in checks:
+    checks = (("position_delay", vehicle.position_delay, dt_att,
+               max_delay_ticks(config.position_delay_capacity, loops.attitudes_per_position),
+               "position_delay_capacity", config.position_delay_capacity, "attitude ticks"),
+              ("mixer_delay", vehicle.mixer_delay, config.dt,
+               max_delay_ticks(config.mixer_delay_capacity, loops.steps_per_mixer),
+               "mixer_delay_capacity", config.mixer_delay_capacity, "physics steps"))
+    for name, value, tick, most, cap_name, cap, unit in checks:
         arr = np.asarray(value, dtype=np.float64)
         if not np.all(np.isfinite(arr)) or np.any(arr < 0):
             raise DcjaxError(f"{name} must be finite and >= 0 s, got {arr.tolist()}")
         worst = float(np.max(arr))
-        if worst / tick > cap - 1 + 1e-9:
+        if worst / tick > most + 1e-6:
             raise DcjaxError(
                 f"{name} = {worst:g} s is {worst / tick:g} {unit}, beyond the ring buffer "
-                f"(SimConfig.{cap_name} = {cap} holds at most {cap - 1} {unit} = "
-                f"{(cap - 1) * tick:g} s); raise {cap_name}")
+                f"(SimConfig.{cap_name} = {cap} holds at most {most} {unit} = "
+                f"{most * tick:g} s); raise {cap_name}")
+
+
+def capacities_for(vehicle: Vehicle, config: SimConfig, position_delay: float,
+                   mixer_delay: float) -> SimConfig:
+    """`config` with ring buffers at least large enough for the given delays (s)."""
+    loops = loop_structure(vehicle, config)
+    dt_att = config.dt * loops.steps_per_attitude
+    need_f = int(np.ceil(position_delay / dt_att - 1e-6))
+    need_eta = int(np.ceil(mixer_delay / config.dt - 1e-6))
+    cap_f = -(-(need_f + 1) // loops.attitudes_per_position) + 1
+    cap_eta = -(-(need_eta + 1) // loops.steps_per_mixer) + 1
+    return dataclasses.replace(
+        config, position_delay_capacity=max(config.position_delay_capacity, cap_f),
+        mixer_delay_capacity=max(config.mixer_delay_capacity, cap_eta))
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
