@@ -70,7 +70,12 @@ def _cmd_tune(args) -> int:
 
 
 def _cmd_bench(args) -> int:
+    import jax
+
     from dcjax.bench import run_bench
+
+    jax.config.update("jax_enable_x64", True)   # float64 rows; float32 stays explicit
+    jax.config.update("jax_enable_compilation_cache", False)   # compile times must be real
 
     run_bench(quick=args.quick, out_file=args.out)
     return 0

@@ -32,7 +32,8 @@ from dcjax.position import PositionState, position_control
 from dcjax.rate import RateState, rate_control
 from dcjax.rotation import matvec, rotation_to_quat
 from dcjax.trajectory import Trajectory, evaluate, position
-from dcjax.vehicle import GRAVITY, Vehicle, allocation_inverse, allocation_matrix, max_rotor_thrust
+from dcjax.vehicle import (GRAVITY, Vehicle, allocation_inverse, allocation_matrix,
+                           max_rotor_thrust, wrench_from_thrusts)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +51,8 @@ class SimConfig:
             (capacity - 1)·(physics steps per mixer tick) - 1 physics steps.
         divergence_bound: a rollout whose error exceeds this (m), or is non-finite, is diverged.
         unroll_inner: unroll the mixer-tick and physics-step scans (faster on CPU).
+        checkpoint: rematerialise each position tick in reverse-mode gradients (jax.checkpoint),
+            so memory holds one carry per position tick instead of every intermediate.
     """
 
     duration: float = 10.0
@@ -60,6 +63,7 @@ class SimConfig:
     mixer_delay_capacity: int = 8
     divergence_bound: float = 1.0
     unroll_inner: bool = True
+    checkpoint: bool = False
 
     def __post_init__(self):
         check_positive("duration", self.duration, "s")
@@ -173,6 +177,7 @@ jax.tree_util.register_dataclass(
 )
 
 
+
 def reference_force(vehicle: Vehicle, traj: Trajectory, t):
     """f̄ on the reference with zero error: m(p̈_d(t) - g), N."""
     acc = evaluate(traj, t).acc
@@ -210,8 +215,29 @@ def _cast(tree, dtype):
     return jax.tree.map(lambda x: jnp.asarray(x, dtype=dtype), tree)
 
 
-def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfig,
-              record: bool):
+@dataclasses.dataclass(frozen=True)
+class Constants:
+    """Per-rollout constants, computed once outside the scan."""
+
+    alloc: jax.Array
+    alloc_inv: jax.Array
+    eta_max: jax.Array
+    decays: tuple          # e^{-λ_η s} for s = 0, dt/2, dt (the RK4 stage times)
+    delay_f: tuple         # Δ_f as (whole, fraction) attitude ticks
+    delay_eta: tuple       # Δ_η as (whole, fraction) physics steps
+
+
+jax.tree_util.register_dataclass(
+    Constants, data_fields=[f.name for f in dataclasses.fields(Constants)], meta_fields=[])
+
+
+def setup(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfig):
+    """Cast the inputs to the config's dtype and build the initial carry and the constants.
+
+    The vehicle starts exactly on the reference (position, velocity, attitude and rates from
+    flatness, rotors at the thrust it needs) and the delay lines hold the reference's past
+    samples, so a rollout has no start-up transient.
+    """
     dtype = config.jnp_dtype
     vehicle, ctrl, traj = _cast(vehicle, dtype), _cast(ctrl, dtype), _cast(traj, dtype)
     loops = loop_structure(vehicle, config)
@@ -221,20 +247,19 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
     dt_pos = dt_att * loops.attitudes_per_position
     cap_f, cap_eta = config.position_delay_capacity, config.mixer_delay_capacity
 
-    # Per-rollout constants: computed once, outside the scan.
-    alloc, alloc_inv = allocation_matrix(vehicle), allocation_inverse(vehicle)
-    eta_max = max_rotor_thrust(vehicle)
     decay_half = jnp.exp(-vehicle.motor_gain * (0.5 * dt))
-    decays = (jnp.ones_like(decay_half), decay_half, decay_half * decay_half)
     # Delays in ticks of the consumer (attitude ticks for Δ_f, physics steps for Δ_η), clamped
     # so a traced value can never read past the buffer (the boundary `check_delays` refuses
     # such values with a clear error).
     max_f = max_delay_ticks(cap_f, loops.attitudes_per_position)
     max_eta = max_delay_ticks(cap_eta, loops.steps_per_mixer)
-    delay_f = split_delay(jnp.clip(vehicle.position_delay / dt_att, 0.0, max_f))
-    delay_eta = split_delay(jnp.clip(vehicle.mixer_delay / dt, 0.0, max_eta))
+    consts = Constants(
+        alloc=allocation_matrix(vehicle), alloc_inv=allocation_inverse(vehicle),
+        eta_max=max_rotor_thrust(vehicle),
+        decays=(jnp.ones_like(decay_half), decay_half, decay_half * decay_half),
+        delay_f=split_delay(jnp.clip(vehicle.position_delay / dt_att, 0.0, max_f)),
+        delay_eta=split_delay(jnp.clip(vehicle.mixer_delay / dt, 0.0, max_eta)))
 
-    # Initial state: exactly on the reference, delay lines filled with its past samples.
     sample_times_f = -jnp.arange(cap_f).astype(dtype) * dt_pos
     history_f = jax.vmap(lambda t: reference_packet(vehicle, ctrl, traj, t, dt_pos))(
         sample_times_f)
@@ -244,7 +269,7 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
     body0 = reference_body_state(traj, zero)
     f0, f_prev = reference_force(vehicle, traj, zero), reference_force(vehicle, traj, -dt_pos)
     u0 = reference_rotor_thrusts(vehicle, traj, zero)
-    wrench0 = matvec(alloc, u0)
+    wrench0 = matvec(consts.alloc, u0)
     carry = Carry(
         body=body0, eta=u0,
         position_state=PositionState(integral=jnp.zeros(3, dtype), prev_force=f_prev,
@@ -258,6 +283,19 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
         sum_sq=zero, max_sq=zero, diverged_at=-jnp.ones((), dtype),
         step=jnp.zeros((), jnp.int32),
     )
+    return (vehicle, ctrl, traj), carry, consts
+
+
+def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfig,
+              record: bool):
+    (vehicle, ctrl, traj), carry, consts = setup(vehicle, ctrl, traj, config)
+    dtype = config.jnp_dtype
+    loops = loop_structure(vehicle, config)
+    dt = config.dt
+    dt_mix = dt * loops.steps_per_mixer
+    dt_pos = dt_mix * loops.mixers_per_attitude * loops.attitudes_per_position
+    alloc, alloc_inv, eta_max, decays = consts.alloc, consts.alloc_inv, consts.eta_max, consts.decays
+    delay_f, delay_eta = consts.delay_f, consts.delay_eta
     integrate = INTEGRATORS[config.integrator]
     bound_sq = config.divergence_bound**2
 
@@ -265,7 +303,7 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
         u_delayed = delay_line_read(c.motor_line, c.step, delay_eta, loops.steps_per_mixer)
 
         def wrench_at(stage):
-            w = matvec(alloc, motor_response(c.eta, u_delayed, decays[stage]))
+            w = wrench_from_thrusts(vehicle, motor_response(c.eta, u_delayed, decays[stage]))
             return w[0], w[1:]
 
         body = integrate(vehicle, c.body, wrench_at, dt)
@@ -308,7 +346,8 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
         c = dataclasses.replace(c, force_line=line, position_state=position_state)
         return jax.lax.scan(attitude_tick, c, length=loops.attitudes_per_position)
 
-    carry, trace = jax.lax.scan(position_tick, carry, length=loops.position_ticks)
+    body = jax.checkpoint(position_tick) if config.checkpoint else position_tick
+    carry, trace = jax.lax.scan(body, carry, length=loops.position_ticks)
     rmse = jnp.sqrt(carry.sum_sq / loops.n_steps)
     metrics = Metrics(rmse=rmse, max_err=jnp.sqrt(carry.max_sq),
                       diverged=(carry.diverged_at >= 0) | ~jnp.isfinite(rmse),

@@ -49,9 +49,10 @@ AXES = {
     "period": ("trajectory", "s", None),
     "altitude": ("trajectory", "m", None),
     "size_scale": ("trajectory", "", None),
+    "speed_scale": ("trajectory", "", None),
 }
 POSITIVE_AXES = {"delay_scale", "motor_gain", "comp_lambda_f_xy", "comp_lambda_f_z",
-                 "comp_lambda_eta", "radius", "width", "period", "size_scale"}
+                 "comp_lambda_eta", "radius", "width", "period", "size_scale", "speed_scale"}
 DEFAULT_PATH = {"circle": dict(radius=1.0, period=2.6, altitude=1.0),
                 "figure8": dict(width=1.0, height=0.35, period=4.2, altitude=1.0)}
 TOP_KEYS = {"name", "vehicles", "controllers", "trajectories", "duration", "dt", "seed",
@@ -302,6 +303,7 @@ def build_batch(spec: SweepSpec, vname: str, rows: np.ndarray):
         sel = traj_idx == f
         size = pts.get("size_scale", np.ones(n))[sel]
         kw = {k: pts.get(k, np.full(n, v))[sel] for k, v in DEFAULT_PATH[family].items()}
+        kw["period"] = kw["period"] / pts.get("speed_scale", np.ones(n))[sel]
         if family == "circle":
             fam = circle_leaves(kw["radius"] * size, kw["period"], kw["altitude"])
         else:
@@ -485,6 +487,7 @@ def _warn_infeasible(spec: SweepSpec, vehicle: Vehicle):
         kw = {k: spec.points.get(k, np.full(spec.n_points, v))[idx]
               for k, v in DEFAULT_PATH[family].items()}
         size = spec.points.get("size_scale", np.ones(spec.n_points))
+        kw["period"] = kw["period"] / spec.points.get("speed_scale", np.ones(spec.n_points))
         if family == "circle":
             leaves = circle_leaves(kw["radius"] * size, kw["period"], kw["altitude"])
         else:

@@ -12,7 +12,7 @@ from dcjax.motors import motor_response
 from dcjax.rotation import attitude_error, hat, quat_to_rotation, rotation_to_quat, vee
 from dcjax.closed_loop import reference_rotor_thrusts
 from dcjax.trajectory import evaluate, position
-from dcjax.vehicle import GRAVITY, allocation_inverse, allocation_matrix
+from dcjax.vehicle import GRAVITY, allocation_inverse, allocation_matrix, wrench_from_thrusts
 
 F64 = jnp.float64
 # Central differences with h = 1e-5 s on smooth signals: truncation ~h² ≈ 1e-10, round-off
@@ -103,6 +103,8 @@ def test_mixer_inverts_allocation(make):
     b, b_inv = np.asarray(allocation_matrix(veh)), np.asarray(allocation_inverse(veh))
     np.testing.assert_allclose(b @ b_inv, np.eye(4), atol=1e-12)
     np.testing.assert_allclose(b_inv @ b, np.eye(4), atol=1e-12)
+    eta = np.array([0.3, 0.1, 0.25, 0.2])
+    np.testing.assert_allclose(wrench_from_thrusts(veh, jnp.asarray(eta)), b @ eta, rtol=1e-12)
     # X geometry: roll torque from the left/right pairs, yaw from spin directions.
     assert np.allclose(b[1], float(veh.arm) / np.sqrt(2) * np.array([1, 1, -1, -1]))
     assert np.allclose(b[3], float(veh.kappa) * np.array([1, -1, 1, -1]))

@@ -1,0 +1,254 @@
+"""`dcjax bench`: rollout throughput, compile time and memory, forward and gradient, against
+NumPy and per-rollout Python-loop baselines of the same closed loop.
+
+rollout-steps/s = rollouts × physics steps / wall seconds, for 10 s rollouts at 1 kHz on the
+Crazyflie (its 500 Hz attitude loop makes it the heavier of the two presets) flying the
+figure-∞. Compile time is measured apart (lower + compile); runs block on the results; rates
+are the median and the min over repeats after a warm-up. Batches are sharded over every local
+device (one per core with the CLI's default). Peak memory is XLA's own account of the compiled
+program (arguments + outputs + temporaries, `memory_analysis`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dcjax.closed_loop import SimConfig, loop_structure, rollout, stack
+from dcjax.controllers import CONTROLLER_NAMES, controller
+from dcjax.trajectory import figure_eight
+from dcjax.vehicle import crazyflie
+
+FULL_BATCHES = (1, 16, 256, 1024, 4096, 16384)
+DURATION = 10.0
+COMP_PARAMS = ("comp_lambda_f", "comp_delta_f", "comp_lambda_eta", "comp_delta_eta")
+
+
+def _sharding(batch):
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = jax.local_devices()
+    n = len(devices) if batch % len(devices) == 0 else 1
+    mesh = Mesh(np.array(devices[:n]), ("batch",))
+    return NamedSharding(mesh, PartitionSpec("batch")), n
+
+
+def _inputs(batch, dtype, name="casc_pid"):
+    """`batch` copies of one rollout's leaves (broadcast: stacking thousands of small arrays
+    one by one costs seconds of Python per call)."""
+    veh = crazyflie(dtype=dtype)
+    one = (veh, controller(name, veh, dtype=dtype), figure_eight(dtype=dtype))
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), one)
+
+
+def _time(fn, args, repeats, warmup=True):
+    if warmup:
+        jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def _peak_mb(compiled):
+    try:
+        m = compiled.memory_analysis()
+        total = (m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes)
+        return total / 2**20
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        return None
+
+
+def _record(ctrl, batch, dtype, mode, steps, times, compile_s, peak, devices):
+    rates = [batch * steps / t for t in times]
+    return {"controller": ctrl, "batch": batch, "dtype": dtype, "mode": mode,
+            "rollout_steps_per_s": statistics.median(rates),
+            "rollout_steps_per_s_min": min(rates), "compile_s": compile_s,
+            "peak_mem_mb": peak, "devices": devices, "repeats": len(times)}
+
+
+def bench_forward(batch, dtype, config, repeats, warmup, progress=print):
+    """One compiled program per (batch, dtype); every controller reuses it (same structure)."""
+    sharding, n_dev = _sharding(batch)
+    fn = jax.jit(jax.vmap(lambda v, c, t: rollout(v, c, t, config)), in_shardings=sharding,
+                 out_shardings=sharding)
+    args = jax.device_put(_inputs(batch, dtype), sharding)
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    peak = _peak_mb(compiled)
+    steps = loop_structure(crazyflie(), config).n_steps
+    out = []
+    for k, name in enumerate(CONTROLLER_NAMES):
+        args = jax.device_put(_inputs(batch, dtype, name), sharding)
+        times = _time(compiled, args, repeats, warmup=warmup and k == 0)
+        out.append(_record(name, batch, config.dtype, "forward", steps, times, compile_s, peak,
+                           n_dev))
+        progress(f"  forward {config.dtype} batch {batch:>5} {name:9s} "
+                 f"{out[-1]['rollout_steps_per_s']:.3g} rollout-steps/s")
+    return out
+
+
+def _comp_loss(config):
+    def loss(params, vehicles, ctrl, trajs):
+        import dataclasses
+
+        c = dataclasses.replace(ctrl, comp_lambda_f=ctrl.comp_lambda_f * params[0],
+                                comp_delta_f=ctrl.comp_delta_f * params[1],
+                                comp_lambda_eta=ctrl.comp_lambda_eta * params[2],
+                                comp_delta_eta=ctrl.comp_delta_eta * params[3])
+        m = jax.vmap(lambda v, t: rollout(v, c, t, config))(vehicles, trajs)
+        return jnp.mean(m.rmse)
+
+    return loss
+
+
+def bench_gradient(batch, mode, config, repeats, progress=print):
+    """d(mean RMSE)/d(Λ_f, Δ_f, Λ_η, Δ_η scales) for Comb. DC, forward or reverse mode."""
+    import dataclasses
+
+    cfg = dataclasses.replace(config, checkpoint=(mode == "grad_rev"))
+    loss = _comp_loss(cfg)
+    if mode == "grad_fwd":
+        def grad(p, v, c, t):
+            basis = jnp.eye(4, dtype=p.dtype)
+            return jax.vmap(lambda e: jax.jvp(lambda q: loss(q, v, c, t), (p,), (e,))[1])(basis)
+    else:
+        grad = jax.grad(loss)
+    vehicles, ctrls, trajs = _inputs(batch, cfg.jnp_dtype, "comb_dc")
+    ctrl = jax.tree.map(lambda x: x[0], ctrls)
+    params = jnp.ones(4, cfg.jnp_dtype)
+    fn = jax.jit(grad)
+    t0 = time.perf_counter()
+    compiled = fn.lower(params, vehicles, ctrl, trajs).compile()
+    compile_s = time.perf_counter() - t0
+    steps = loop_structure(crazyflie(), cfg).n_steps
+    times = _time(compiled, (params, vehicles, ctrl, trajs), repeats)
+    rec = _record("comb_dc", batch, cfg.dtype, mode, steps, times, compile_s,
+                  _peak_mb(compiled), 1)
+    progress(f"  {mode} {cfg.dtype} batch {batch:>5} comb_dc "
+             f"{rec['rollout_steps_per_s']:.3g} rollout-steps/s, peak {rec['peak_mem_mb']:.0f} MB")
+    return rec
+
+
+def bench_compile_all(config):
+    """Compile time of one forward program that flies all five controllers side by side."""
+    veh = crazyflie()
+    args = (stack([veh] * 5), stack([controller(c, veh) for c in CONTROLLER_NAMES]),
+            stack([figure_eight()] * 5))
+    fn = jax.jit(jax.vmap(lambda v, c, t: rollout(v, c, t, config)))
+    t0 = time.perf_counter()
+    fn.lower(*args).compile()
+    return time.perf_counter() - t0
+
+
+def bench_baselines(config, progress=print):
+    """NumPy (vectorised over the batch) and a per-rollout Python loop, Casc. PID, float64."""
+    import dataclasses
+    import sys
+
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    if not os.path.isdir(os.path.join(repo, "benchmarks")):
+        progress("  baselines skipped: benchmarks/ is not beside this dcjax (install with -e)")
+        return []
+    sys.path.insert(0, repo)
+    from benchmarks.numpy_baseline import initial_state, run_numpy_batch, run_python_loop
+
+    cfg = dataclasses.replace(config, duration=1.0, dtype="float64")
+    steps = loop_structure(crazyflie(), cfg).n_steps
+    out = []
+    for label, fn, batch in (("numpy_vectorised", run_numpy_batch, 256),
+                             ("python_loop", run_python_loop, 2)):
+        args = _inputs(batch, jnp.float64)
+        state = initial_state(*args, cfg)
+        t0 = time.perf_counter()
+        fn(*args, cfg, state=state)
+        wall = time.perf_counter() - t0
+        out.append({"baseline": label, "controller": "casc_pid", "batch": batch,
+                    "dtype": "float64", "horizon_s": cfg.duration,
+                    "rollout_steps_per_s": batch * steps / wall})
+        progress(f"  baseline {label:17s} batch {batch:>4}: "
+                 f"{out[-1]['rollout_steps_per_s']:.3g} rollout-steps/s")
+    return out
+
+
+def plot_rates(records, out_file):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for dtype, ls in (("float32", "-"), ("float64", "--")):
+        for name in CONTROLLER_NAMES:
+            pts = sorted((r["batch"], r["rollout_steps_per_s"]) for r in records
+                         if r["mode"] == "forward" and r["dtype"] == dtype
+                         and r["controller"] == name)
+            if pts:
+                ax.plot(*zip(*pts), ls, marker="o", ms=3, label=f"{name} {dtype}")
+    ax.set(xscale="log", yscale="log", xlabel="batch (rollouts)", ylabel="rollout-steps/s",
+           title="dcjax forward throughput (10 s at 1 kHz)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(out_file, dpi=110)
+    plt.close(fig)
+
+
+def run_bench(quick: bool = False, out_file: str = "results/bench.json", progress=print) -> dict:
+    """The whole suite (quick: forward float32 at batch 4096 for every controller, compile time
+    and the baselines, in under a minute on 2 cores)."""
+    config = SimConfig(duration=DURATION)
+    t_start = time.perf_counter()
+    records = []
+    batches = (4096,) if quick else FULL_BATCHES
+    dtypes = [("float32", jnp.float32)]
+    if not quick and jax.config.jax_enable_x64:
+        dtypes.append(("float64", jnp.float64))
+    for label, dt in dtypes:
+        cfg = SimConfig(duration=DURATION, dtype=label)
+        for b in batches:
+            repeats = 1 if quick else (3 if b <= 1024 else 2)
+            records += bench_forward(b, dt, cfg, repeats, warmup=not quick, progress=progress)
+    if not quick:
+        for mode, batch in (("grad_fwd", 256), ("grad_rev", 256), ("grad_rev", 1024)):
+            records.append(bench_gradient(batch, mode, config, repeats=1, progress=progress))
+    if quick:   # the batch-4096 program already flies all five (they differ only in leaves)
+        compile_all = next(r["compile_s"] for r in records if r["mode"] == "forward")
+    else:
+        compile_all = bench_compile_all(config)
+    progress(f"  compile, all five controllers in one forward program: {compile_all:.2f} s")
+    baselines = bench_baselines(config, progress)
+    best = {d: max((r["rollout_steps_per_s"] for r in records if r["mode"] == "forward"
+                    and r["controller"] == "casc_pid" and r["dtype"] == d), default=None)
+            for d in ("float32", "float64")}
+    speedups = {f"{b['baseline']}_vs_dcjax_{d}": (best[d] / b["rollout_steps_per_s"]
+                                                  if best[d] else None)
+                for b in baselines for d in best}
+    result = {
+        "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                    "cpu_count": os.cpu_count(), "python": platform.python_version()},
+        "jax_version": jax.__version__,
+        "devices": [f"{d.platform}:{d.device_kind}" for d in jax.local_devices()],
+        "vehicle": "crazyflie", "trajectory": "figure8", "duration_s": DURATION, "dt_s": 1e-3,
+        "quick": quick, "results": records, "compile_all_controllers_s": compile_all,
+        "baselines": baselines, "speedup_over_baselines": speedups,
+        "wall_s": time.perf_counter() - t_start,
+    }
+    os.makedirs(os.path.dirname(out_file) or ".", exist_ok=True)
+    tmp = out_file + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(result, f, indent=1)
+    os.replace(tmp, out_file)
+    plot_rates(records, os.path.splitext(out_file)[0] + ".png")
+    progress(f"wrote {out_file} in {result['wall_s']:.0f} s")
+    return result

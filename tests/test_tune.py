@@ -1,0 +1,105 @@
+"""Autotuning: gradients against finite differences, parameterisation, and optimality."""
+
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dcjax.controllers import controller
+from dcjax.tune import (apply_params, decode, encode, load_tune, make_loss, parse_tune, tune,
+                        value_and_grad)
+from dcjax.vehicle import PRESETS
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# float64 central differences with step 1e-4 in θ on a smooth loss: truncation ~1e-8 relative.
+GRAD_RTOL = 1e-4
+FD_STEP = 1e-4
+
+
+def _small(**over):
+    raw = {"vehicle": "crazyflie", "controller": "comb_dc", "duration": 1.0, "dtype": "float64",
+           "train": {"trajectories": [{"family": "figure8", "width": 0.6, "height": 0.2,
+                                       "period": 3.0},
+                                      {"family": "circle", "radius": 0.5, "period": 3.0}]},
+           "test": {"trajectories": [{"family": "circle", "radius": 0.4, "period": 3.0}]},
+           "optimizer": {"iterations": 12, "learning_rate": 0.1}}
+    raw.update(over)
+    return parse_tune(raw)
+
+
+@pytest.mark.parametrize("gradient", ["forward", "reverse"])
+@pytest.mark.parametrize("point", [0, 1, 2])
+def test_gradient_matches_central_finite_differences(gradient, point):
+    spec = _small(gradient=gradient,
+                  free=["lead_f_xy", "lead_f_z", "lead_eta", "kp_scale"])
+    ctrl = controller("comb_dc", PRESETS["crazyflie"](dtype=jnp.float64), dtype=jnp.float64)
+    loss = make_loss(spec, ctrl, spec.train)
+    theta = jnp.asarray([[-0.8, -1.2, -0.5, 0.1], [0.3, -0.4, -1.0, -0.2],
+                         [-0.2, 0.5, 0.2, 0.3]][point], jnp.float64)
+    value, grad = jax.jit(value_and_grad(loss, gradient))(theta)
+    f = jax.jit(loss)
+    for k in range(theta.shape[0]):
+        e = jnp.zeros_like(theta).at[k].set(FD_STEP)
+        fd = (float(f(theta + e)) - float(f(theta - e))) / (2 * FD_STEP)
+        assert float(grad[k]) == pytest.approx(fd, rel=GRAD_RTOL, abs=1e-9), (k, grad, fd)
+    assert float(value) == pytest.approx(float(f(theta)), rel=1e-12)
+
+
+def test_decode_stays_in_bounds_and_inverts_encode():
+    spec = _small(bounds={"lead_f_xy": [0.005, 0.2]})
+    for theta in (jnp.full(3, -50.0), jnp.full(3, 50.0), jnp.zeros(3)):
+        vals = decode(theta, spec)
+        for p, v in vals.items():
+            lo, hi = spec.bounds[p]
+            assert lo * (1 - 1e-6) <= float(v) <= hi * (1 + 1e-6)
+    target = {"lead_f_xy": 0.03, "lead_f_z": 0.02, "lead_eta": 0.06}
+    back = decode(encode(target, spec), spec)
+    for p in target:
+        assert float(back[p]) == pytest.approx(target[p], rel=1e-6)
+
+
+def test_only_lead_times_matter():
+    """(5.14)/(5.17) see Λ, Δ only through Λ⁻¹ + Δ: two splits of one lead fly identically."""
+    veh = PRESETS["crazyflie"]()
+    a = controller("comb_dc", veh)
+    b = apply_params(a, {"lead_f_xy": 0.0 + float(1 / a.comp_lambda_f[0] + a.comp_delta_f),
+                         "lead_f_z": float(1 / a.comp_lambda_f[1] + a.comp_delta_f),
+                         "lead_eta": float(1 / a.comp_lambda_eta + a.comp_delta_eta)})
+    assert float(b.comp_delta_f) == 0.0 and float(a.comp_delta_f) > 0
+    from dcjax import figure_eight, simulate
+    from dcjax.closed_loop import SimConfig
+
+    cfg = SimConfig(duration=2.0)
+    ra, rb = simulate(veh, a, figure_eight(), cfg).rmse, simulate(veh, b, figure_eight(), cfg).rmse
+    assert float(ra) == pytest.approx(float(rb), rel=1e-5)
+
+
+def test_tuning_reduces_loss_from_a_bad_start_and_matches_grid_optimum():
+    """One free lead time: the tuned loss is within 2% of the best point of a dense grid."""
+    spec = _small(free=["lead_eta"], bounds={"lead_eta": [0.002, 0.3]}, dtype="float32",
+                  optimizer={"iterations": 25, "learning_rate": 0.2})
+    result = tune(spec, progress=False)
+    assert result["final_rmse_m"]["train"] <= result["initial_rmse_m"]["train"]
+    ctrl = controller("comb_dc", PRESETS["crazyflie"]())
+    loss = jax.jit(make_loss(spec, ctrl, spec.train))
+    grid = np.geomspace(0.002, 0.3, 60)
+    values = [float(loss(encode({"lead_eta": g}, spec))) for g in grid]
+    best = min(values)
+    assert result["final_rmse_m"]["train"] <= 1.02 * best, (result["final_rmse_m"], best)
+    assert set(result) >= {"initial_params", "final_params", "initial_lead_times",
+                           "final_lead_times", "initial_rmse_m", "final_rmse_m", "history",
+                           "wall_s"}
+    assert len(result["history"]) == 25
+
+
+def test_ready_tune_configs_parse():
+    for name in ("tune_crazyflie", "tune_aero", "tune_high_delay"):
+        spec = load_tune(os.path.join(REPO, "tune", f"{name}.toml"))
+        assert spec.free == ("lead_f_xy", "lead_f_z", "lead_eta")
+        assert len(spec.train) == 8 and len(spec.test) == 4
+    high = load_tune(os.path.join(REPO, "tune", "tune_high_delay.toml"))
+    assert float(high.plants[0].position_delay) == pytest.approx(0.03)
+    assert float(high.plants[0].motor_gain) == pytest.approx(20.0 / 3)
