@@ -18,14 +18,14 @@ from dcjax.controllers import (CONTROLLER_LABELS, CONTROLLER_NAMES, Controller, 
 from dcjax.errors import DcjaxError
 from dcjax.closed_loop import (Metrics, SimConfig, Trace, check_delays, rollout, rollout_batch,
                             rollout_trace, stack)
-from dcjax.api import simulate, simulate_trace
+from dcjax.api import batch_summary, simulate, simulate_trace
 from dcjax.trajectory import Trajectory, circle, figure_eight, hover, make_trajectory
 from dcjax.vehicle import Vehicle, crazyflie, intel_aero, make_vehicle
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "CONTROLLER_LABELS", "CONTROLLER_NAMES", "Controller", "DcjaxError", "GainSet", "Metrics",
+    "CONTROLLER_LABELS", "CONTROLLER_NAMES", "Controller", "batch_summary", "DcjaxError", "GainSet", "Metrics",
     "SimConfig", "Trace", "Trajectory", "Vehicle", "casc_pid", "check_delays", "circle",
     "comb_dc", "controller", "crazyflie", "diff_flat", "figure_eight", "hover", "intel_aero",
     "lead_times", "make_trajectory", "make_vehicle", "mixer_dc", "pos_dc", "rollout",

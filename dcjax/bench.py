@@ -23,6 +23,7 @@ import numpy as np
 
 from dcjax.closed_loop import SimConfig, loop_structure, rollout, stack
 from dcjax.controllers import CONTROLLER_NAMES, controller
+from dcjax.files import atomic_write
 from dcjax.trajectory import figure_eight
 from dcjax.vehicle import crazyflie
 
@@ -245,10 +246,7 @@ def run_bench(quick: bool = False, out_file: str = "results/bench.json", progres
         "wall_s": time.perf_counter() - t_start,
     }
     os.makedirs(os.path.dirname(out_file) or ".", exist_ok=True)
-    tmp = out_file + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(result, f, indent=1)
-    os.replace(tmp, out_file)
+    atomic_write(out_file, json.dumps(result, indent=1))
     plot_rates(records, os.path.splitext(out_file)[0] + ".png")
     progress(f"wrote {out_file} in {result['wall_s']:.0f} s")
     return result

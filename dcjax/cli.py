@@ -63,9 +63,11 @@ def _cmd_sweep(args) -> int:
 
 
 def _cmd_tune(args) -> int:
-    from dcjax.tune import run_tune_file
+    from dcjax.tune import load_tune, run_tune_file
 
-    run_tune_file(args.config, out_dir=args.out, progress=not args.no_progress)
+    _enable_x64_if_asked(load_tune(args.config).config.dtype)
+    run_tune_file(args.config, out_dir=args.out, progress=not args.no_progress,
+                  resume=args.resume)
     return 0
 
 
@@ -110,6 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("tune", help="tune the delay compensation by gradient descent")
     p.add_argument("config", help="tune config (TOML); see README 'Tune configs'")
     p.add_argument("--out", default=None, help="output folder (default: results/<config name>)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted tune")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_tune)
 

@@ -24,7 +24,8 @@ from dcjax.controllers import Controller
 from dcjax.delay import (delay_line_prefill, delay_line_push, delay_line_read, max_delay_ticks,
                          split_delay)
 from dcjax.dynamics import INTEGRATORS, RigidBodyState
-from dcjax.errors import DcjaxError, check_choice, check_positive, check_whole_multiple
+from dcjax.errors import (DcjaxError, check_choice, check_positive, check_scalar,
+                          check_whole_multiple)
 from dcjax.flatness import flat_outputs
 from dcjax.mixer import MixerState, mix
 from dcjax.motors import motor_response
@@ -66,6 +67,9 @@ class SimConfig:
     checkpoint: bool = False
 
     def __post_init__(self):
+        for name in ("duration", "dt", "divergence_bound"):
+            # stored as a plain float: the config is hashed as a static argument
+            object.__setattr__(self, name, check_scalar(name, getattr(self, name)))
         check_positive("duration", self.duration, "s")
         check_positive("dt", self.dt, "s")
         check_choice("integrator", self.integrator, INTEGRATORS)
@@ -294,7 +298,7 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
     dt = config.dt
     dt_mix = dt * loops.steps_per_mixer
     dt_pos = dt_mix * loops.mixers_per_attitude * loops.attitudes_per_position
-    alloc, alloc_inv, eta_max, decays = consts.alloc, consts.alloc_inv, consts.eta_max, consts.decays
+    alloc_inv, eta_max, decays = consts.alloc_inv, consts.eta_max, consts.decays
     delay_f, delay_eta = consts.delay_f, consts.delay_eta
     integrate = INTEGRATORS[config.integrator]
     bound_sq = config.divergence_bound**2
@@ -423,6 +427,11 @@ def rollout_batch(vehicles: Vehicle, ctrls: Controller, trajs: Trajectory,
 
     Changing any leaf's values never recompiles; only a new batch size or static structure does.
     """
+    from dcjax.api import validate_controller, validate_trajectory, validate_vehicle
+
+    validate_vehicle(vehicles)
+    validate_controller(ctrls)
+    validate_trajectory(trajs)
     check_delays(vehicles, config)
     return _batch(vehicles, ctrls, trajs, config)
 

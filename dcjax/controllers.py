@@ -102,8 +102,11 @@ def default_gains(vehicle: Vehicle) -> GainSet:
 
 
 def lead_times(ctrl: Controller):
-    """(τ_f,xy, τ_f,z) and τ_η in s, zero where the compensation is switched off."""
-    tau_f = ctrl.pos_dc * (1.0 / ctrl.comp_lambda_f + ctrl.comp_delta_f)
+    """(τ_f,xy, τ_f,z) and τ_η in s, zero where the compensation is switched off.
+
+    Also accepts a stacked batch of controllers (leading axis), for validation.
+    """
+    tau_f = ctrl.pos_dc[..., None] * (1.0 / ctrl.comp_lambda_f + ctrl.comp_delta_f[..., None])
     tau_eta = ctrl.mixer_dc * (1.0 / ctrl.comp_lambda_eta + ctrl.comp_delta_eta)
     return tau_f, tau_eta
 

@@ -17,11 +17,22 @@ class DcjaxError(ValueError):
     """Bad input to dcjax: the message names the parameter, its value and what is allowed."""
 
 
+def show(value) -> str:
+    """A value as a person reads it: arrays as plain lists, not array(..., dtype=...)."""
+    if hasattr(value, "tolist") and not isinstance(value, (str, bytes)):
+        return repr(value.tolist())
+    return repr(value)
+
+
 def _as_float_array(name: str, value) -> np.ndarray:
+    if isinstance(value, (str, bytes)) or (isinstance(value, (list, tuple)) and any(
+            isinstance(v, (str, bytes, bool)) for v in value)):
+        raise DcjaxError(f"{name} must be a number or array of numbers, got {show(value)} "
+                         f"({type(value).__name__})")
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise DcjaxError(f"{name} must be a number or array of numbers, got {value!r}") from exc
+        raise DcjaxError(f"{name} must be a number or array of numbers, got {show(value)}") from exc
     return arr
 
 
@@ -30,16 +41,26 @@ def check_finite(name: str, value) -> np.ndarray:
     if isinstance(value, bool):
         raise DcjaxError(f"{name} must be a number, got the bool {value!r}")
     arr = _as_float_array(name, value)
+    if arr.dtype == object:
+        raise DcjaxError(f"{name} must be a number or array of numbers, got {show(value)}")
     if not np.all(np.isfinite(arr)):
-        raise DcjaxError(f"{name} must be finite, got {value!r}")
+        raise DcjaxError(f"{name} must be finite, got {show(value)}")
     return arr
+
+
+def check_scalar(name: str, value) -> float:
+    """A single finite number (refuses lists, arrays with a shape, strings, bools)."""
+    arr = check_finite(name, value)
+    if arr.ndim != 0:
+        raise DcjaxError(f"{name} must be a single number, got {show(value)} (shape {arr.shape})")
+    return float(arr)
 
 
 def check_positive(name: str, value, unit: str = "") -> np.ndarray:
     """Finite and > 0 everywhere."""
     arr = check_finite(name, value)
     if not np.all(arr > 0):
-        raise DcjaxError(f"{name} must be > 0{(' ' + unit) if unit else ''}, got {value!r}")
+        raise DcjaxError(f"{name} must be > 0{(' ' + unit) if unit else ''}, got {show(value)}")
     return arr
 
 
@@ -47,7 +68,7 @@ def check_nonnegative(name: str, value, unit: str = "") -> np.ndarray:
     """Finite and >= 0 everywhere."""
     arr = check_finite(name, value)
     if not np.all(arr >= 0):
-        raise DcjaxError(f"{name} must be >= 0{(' ' + unit) if unit else ''}, got {value!r}")
+        raise DcjaxError(f"{name} must be >= 0{(' ' + unit) if unit else ''}, got {show(value)}")
     return arr
 
 
@@ -56,7 +77,7 @@ def check_range(name: str, value, low: float, high: float, unit: str = "") -> np
     arr = check_finite(name, value)
     if not np.all((arr >= low) & (arr <= high)):
         raise DcjaxError(
-            f"{name} must lie in [{low:g}, {high:g}]{(' ' + unit) if unit else ''}, got {value!r}"
+            f"{name} must lie in [{low:g}, {high:g}]{(' ' + unit) if unit else ''}, got {show(value)}"
         )
     return arr
 
@@ -97,5 +118,16 @@ def check_choice(name: str, value, choices: Iterable[str]) -> str:
     if not isinstance(value, str) or value not in choices:
         close = difflib.get_close_matches(str(value), choices, n=1)
         hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise DcjaxError(f"{name} must be one of {choices}, got {value!r}{hint}")
+        raise DcjaxError(f"{name} must be one of {choices}, got {show(value)}{hint}")
     return value
+
+
+def check_number(name: str, value, positive: bool = False) -> float:
+    """A finite Python number from a config (not a bool, not a string); > 0 when positive."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise DcjaxError(f"{name} must be a number, got {value!r} ({type(value).__name__})")
+    if not math.isfinite(value):
+        raise DcjaxError(f"{name} must be finite, got {value!r}")
+    if positive and value <= 0:
+        raise DcjaxError(f"{name} must be > 0, got {value!r}")
+    return float(value)

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dcjax.controllers import CONTROLLER_LABELS, CONTROLLER_NAMES, controller
+from dcjax.files import atomic_write
 from dcjax.closed_loop import (SimConfig, capacities_for, check_delays, rollout, rollout_trace,
                             stack)
 from dcjax.trajectory import circle, figure_eight
@@ -281,8 +282,7 @@ def write_table(records, claims, path, scaled=None):
                     lines.append(f"| {VEHICLE_LABELS[v]} | {p} | {CONTROLLER_LABELS[c]} | "
                                  + " | ".join(cells) + " |")
     lines += ["", EXPLANATIONS]
-    with open(path, "w") as f:
-        f.write("\n".join(lines) + "\n")
+    atomic_write(path, "\n".join(lines) + "\n")
     return "\n".join(lines)
 
 
@@ -332,14 +332,9 @@ def reproduce(out_dir="results/reproduce", config: SimConfig = SimConfig(),
     progress(f"delay-scale study (×{', ×'.join(f'{s:g}' for s in delay_scales)}):")
     scaled = run_delay_scales(config, delay_scales, progress)
     claims = evaluate_claims(records, scaled)
-    tmp = os.path.join(out_dir, "results.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(records, f, indent=1)
-    os.replace(tmp, os.path.join(out_dir, "results.json"))
-    with open(os.path.join(out_dir, "delay_scale.json"), "w") as f:
-        json.dump(scaled, f, indent=1)
-    with open(os.path.join(out_dir, "claims.json"), "w") as f:
-        json.dump(claims, f, indent=1)
+    for name, data in (("results.json", records), ("delay_scale.json", scaled),
+                       ("claims.json", claims)):
+        atomic_write(os.path.join(out_dir, name), json.dumps(data, indent=1))
     table = write_table(records, claims, os.path.join(out_dir, "table.md"), scaled)
     for p, name in (("circle", "fig_circle.png"), ("figure8", "fig_figure8.png")):
         plot_paths(traces, p, os.path.join(out_dir, name))

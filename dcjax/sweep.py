@@ -19,14 +19,14 @@ import json
 import math
 import os
 import time
-import tomllib
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from dcjax.controllers import CONTROLLER_NAMES, controller, known_compensation
-from dcjax.errors import DcjaxError, check_choice, check_keys
+from dcjax.errors import DcjaxError, check_choice, check_keys, check_number
+from dcjax.files import atomic_write, config_name, read_toml
 from dcjax.closed_loop import SimConfig, capacities_for, check_delays, loop_structure, rollout
 from dcjax.trajectory import Trajectory, circle_leaves, figure_eight_leaves, peak_thrust_to_weight
 from dcjax.vehicle import PRESETS, Vehicle
@@ -98,7 +98,7 @@ def _axis_values(name, spec, where):
         num = spec["num"]
         if not isinstance(num, int) or isinstance(num, bool) or num < 1:
             raise DcjaxError(f"{where}.{name}.num must be an integer >= 1, got {num!r}")
-        start, stop = _number(f"{where}.{name}.start", spec["start"]), _number(
+        start, stop = check_number(f"{where}.{name}.start", spec["start"]), check_number(
             f"{where}.{name}.stop", spec["stop"])
         if spec.get("log", False):
             if start <= 0 or stop <= 0:
@@ -111,15 +111,7 @@ def _axis_values(name, spec, where):
                          f"{{start, stop, num}}, got {spec!r}")
     if len(values) == 0:
         raise DcjaxError(f"{where}.{name} is empty: a sweep axis needs at least one value")
-    return np.array([_number(f"{where}.{name}", v) for v in values], np.float64)
-
-
-def _number(name, value):
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise DcjaxError(f"{name} must be a number, got {value!r} ({type(value).__name__})")
-    if not math.isfinite(value):
-        raise DcjaxError(f"{name} must be finite, got {value!r}")
-    return float(value)
+    return np.array([check_number(f"{where}.{name}", v) for v in values], np.float64)
 
 
 def _random_values(name, spec, n, rng):
@@ -129,7 +121,7 @@ def _random_values(name, spec, n, rng):
     for key in ("low", "high"):
         if key not in spec:
             raise DcjaxError(f"random.{name} needs '{key}'")
-    low, high = _number(f"random.{name}.low", spec["low"]), _number(f"random.{name}.high",
+    low, high = check_number(f"random.{name}.low", spec["low"]), check_number(f"random.{name}.high",
                                                                     spec["high"])
     if not low <= high:
         raise DcjaxError(f"random.{name}: low ({low:g}) must be <= high ({high:g})")
@@ -163,7 +155,7 @@ def parse_sweep(raw: dict, name: str = "sweep") -> SweepSpec:
               if k in raw}
     for k in ("duration", "dt", "divergence_bound"):
         if k in sim_kw:
-            sim_kw[k] = _number(k, sim_kw[k])
+            sim_kw[k] = check_number(k, sim_kw[k])
     seed = raw.get("seed", 0)
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise DcjaxError(f"seed must be an integer >= 0, got {seed!r}")
@@ -226,14 +218,7 @@ def _sim_config(vehicles, points, sim_kw) -> SimConfig:
 
 def load_sweep(path: str) -> SweepSpec:
     """Read and validate a sweep TOML file."""
-    try:
-        with open(path, "rb") as f:
-            raw = tomllib.load(f)
-    except FileNotFoundError as exc:
-        raise DcjaxError(f"sweep config {path!r} does not exist") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise DcjaxError(f"sweep config {path!r} is not valid TOML: {exc}") from exc
-    return parse_sweep(raw, name=os.path.splitext(os.path.basename(path))[0])
+    return parse_sweep(read_toml(path, "sweep"), name=config_name(path))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -337,16 +322,6 @@ def _csv_rows(spec, vname, rows, plant, labels, metrics):
 def csv_columns(spec: SweepSpec):
     return (("index", "vehicle", "controller", "trajectory") + spec.axes
             + ("plant_position_delay", "plant_mixer_delay", "plant_motor_gain") + RESULT_COLUMNS)
-
-
-def atomic_write(path: str, text: str) -> None:
-    """Write a file so that it is either complete or absent (rename is atomic on POSIX)."""
-    tmp = f"{path}.tmp.{os.getpid()}"
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _chunk_path(out_dir, chunk: Chunk):

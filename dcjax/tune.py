@@ -23,7 +23,6 @@ import json
 import math
 import os
 import time
-import tomllib
 
 import jax
 import jax.numpy as jnp
@@ -32,7 +31,8 @@ import optax
 
 from dcjax.closed_loop import SimConfig, capacities_for, check_delays, rollout, stack
 from dcjax.controllers import Controller, controller, known_compensation, lead_times
-from dcjax.errors import DcjaxError, check_choice, check_keys
+from dcjax.errors import DcjaxError, check_choice, check_keys, check_number
+from dcjax.files import atomic_write, config_name, read_toml
 from dcjax.trajectory import circle, figure_eight
 from dcjax.vehicle import PRESETS, scale_delays
 
@@ -63,14 +63,6 @@ class TuneSpec:
     raw: dict
 
 
-def _number(name, value, positive=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise DcjaxError(f"{name} must be a finite number, got {value!r}")
-    if positive and value <= 0:
-        raise DcjaxError(f"{name} must be > 0, got {value!r}")
-    return float(value)
-
-
 def _product_trajectories(where, table):
     """families × size_scale × speed_scale around the SPEC paths (the sweep's definition)."""
     from dcjax.sweep import DEFAULT_PATH
@@ -78,8 +70,8 @@ def _product_trajectories(where, table):
     families = table.get("families")
     if not isinstance(families, list) or not families:
         raise DcjaxError(f"{where}.families must be a non-empty list")
-    sizes = [_number(f"{where}.size_scale", v, True) for v in table.get("size_scale", [1.0])]
-    speeds = [_number(f"{where}.speed_scale", v, True) for v in table.get("speed_scale", [1.0])]
+    sizes = [check_number(f"{where}.size_scale", v, True) for v in table.get("size_scale", [1.0])]
+    speeds = [check_number(f"{where}.speed_scale", v, True) for v in table.get("speed_scale", [1.0])]
     out = []
     for fam in families:
         check_choice(f"{where}.families entry", fam, ("circle", "figure8"))
@@ -120,7 +112,7 @@ def _trajectories(where, items):
         allowed = {"family", "radius", "period", "altitude"} if family == "circle" else {
             "family", "width", "height", "period", "altitude"}
         check_keys(f"{where}.trajectories[{k}]", item, allowed)
-        kw = {key: _number(f"{where}.trajectories[{k}].{key}", v) for key, v in item.items()
+        kw = {key: check_number(f"{where}.trajectories[{k}].{key}", v) for key, v in item.items()
               if key != "family"}
         out.append(circle(**kw) if family == "circle" else figure_eight(**kw))
     return out
@@ -136,7 +128,7 @@ def parse_tune(raw: dict, name: str = "tune") -> TuneSpec:
     check_keys("[plant]", plant_cfg, {"delay_scale", "position_delay", "mixer_delay",
                                       "motor_gain", "random"})
     randoms = plant_cfg.pop("random", None)
-    fixed = {k: _number(f"plant.{k}", v, positive=(k in ("delay_scale", "motor_gain")))
+    fixed = {k: check_number(f"plant.{k}", v, positive=(k in ("delay_scale", "motor_gain")))
              for k, v in plant_cfg.items()}
     for k in ("position_delay", "mixer_delay"):
         if fixed.get(k, 0.0) < 0:
@@ -156,7 +148,7 @@ def parse_tune(raw: dict, name: str = "tune") -> TuneSpec:
         for key in ("position_delay", "mixer_delay", "motor_gain"):
             if key in randoms:
                 lo, hi = randoms[key]
-                lo, hi = _number(f"plant.random.{key}[0]", lo), _number(
+                lo, hi = check_number(f"plant.random.{key}[0]", lo), check_number(
                     f"plant.random.{key}[1]", hi)
                 if not 0 <= lo <= hi:
                     raise DcjaxError(f"plant.random.{key} must be [low, high] with 0 <= low <= "
@@ -174,7 +166,7 @@ def parse_tune(raw: dict, name: str = "tune") -> TuneSpec:
         check_choice("bounds key", p, free)
         if not (isinstance(b, list) and len(b) == 2):
             raise DcjaxError(f"bounds.{p} must be [low, high], got {b!r}")
-        lo, hi = _number(f"bounds.{p}[0]", b[0], True), _number(f"bounds.{p}[1]", b[1], True)
+        lo, hi = check_number(f"bounds.{p}[0]", b[0], True), check_number(f"bounds.{p}[1]", b[1], True)
         if not lo < hi:
             raise DcjaxError(f"bounds.{p}: low ({lo:g}) must be < high ({hi:g})")
         bounds[p] = (lo, hi)
@@ -185,15 +177,15 @@ def parse_tune(raw: dict, name: str = "tune") -> TuneSpec:
     opt.update(opt_raw)
     check_choice("optimizer.name", opt["name"], ("adam", "sgd"))
     check_choice("optimizer.schedule", opt["schedule"], ("constant", "cosine"))
-    _number("optimizer.learning_rate", opt["learning_rate"], positive=True)
-    _number("optimizer.clip_norm", opt["clip_norm"], positive=True)
+    check_number("optimizer.learning_rate", opt["learning_rate"], positive=True)
+    check_number("optimizer.clip_norm", opt["clip_norm"], positive=True)
     if not isinstance(opt["iterations"], int) or opt["iterations"] < 1:
         raise DcjaxError(f"optimizer.iterations must be an integer >= 1, got "
                          f"{opt['iterations']!r}")
     gradient = check_choice("gradient", raw.get("gradient", "forward"), ("forward", "reverse"))
     train = _trajectory_set("train", raw.get("train", {}))
     test = _trajectory_set("test", raw.get("test", {}))
-    duration = _number("duration", raw.get("duration", 10.0), positive=True)
+    duration = check_number("duration", raw.get("duration", 10.0), positive=True)
     config = SimConfig(duration=duration, dtype=raw.get("dtype", "float32"),
                        checkpoint=gradient == "reverse")
     worst_f = max(float(p.position_delay) for p in plants)
@@ -205,14 +197,8 @@ def parse_tune(raw: dict, name: str = "tune") -> TuneSpec:
 
 
 def load_tune(path: str) -> TuneSpec:
-    try:
-        with open(path, "rb") as f:
-            raw = tomllib.load(f)
-    except FileNotFoundError as exc:
-        raise DcjaxError(f"tune config {path!r} does not exist") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise DcjaxError(f"tune config {path!r} is not valid TOML: {exc}") from exc
-    return parse_tune(raw, name=os.path.splitext(os.path.basename(path))[0])
+    """Read and validate a tune TOML file."""
+    return parse_tune(read_toml(path, "tune"), name=config_name(path))
 
 
 def decode(theta, spec: TuneSpec) -> dict:
@@ -321,8 +307,36 @@ def report_params(ctrl: Controller, values: dict, known: Controller) -> tuple[di
     return raw, leads
 
 
-def tune(spec: TuneSpec, progress: bool = True):
-    """Run the optimisation. Returns the tune.json dict."""
+def _save_state(path, it, theta, state, history, best):
+    atomic_write(path, json.dumps({
+        "iteration": it, "theta": np.asarray(theta).tolist(),
+        "opt_state": [np.asarray(x).tolist() for x in jax.tree.leaves(state)],
+        "history": history, "best_value": best[0] if math.isfinite(best[0]) else None,
+        "best_theta": np.asarray(best[1]).tolist()}))
+
+
+def _load_state(path, theta, state):
+    with open(path) as f:
+        saved = json.load(f)
+    leaves, treedef = jax.tree.flatten(state)
+    if len(saved["opt_state"]) != len(leaves):
+        raise DcjaxError(f"{path} was written by a different optimiser; delete it to restart")
+    restored = jax.tree.unflatten(treedef, [jnp.asarray(v, dtype=x.dtype).reshape(x.shape)
+                                            for v, x in zip(saved["opt_state"], leaves)])
+    best_value = saved["best_value"] if saved["best_value"] is not None else math.inf
+    return (saved["iteration"] + 1, jnp.asarray(saved["theta"], theta.dtype), restored,
+            saved["history"], (best_value, jnp.asarray(saved["best_theta"], theta.dtype)))
+
+
+def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
+         resume: bool = False, stop_after: int | None = None):
+    """Run the optimisation. Returns the tune.json dict.
+
+    With `state_path`, the iterate, optimiser state and history are written atomically after
+    every iteration, so an interrupted tune loses at most the iteration in flight and
+    `resume=True` continues it (bit-identically: the same iterates as an uninterrupted run).
+    `stop_after` ends the run after that many iterations, as an interruption would (tests).
+    """
     nominal = controller(spec.controller, PRESETS[spec.vehicle]())   # knows nominal delays only
     known = known_compensation(nominal, spec.plants[0])             # knows the (first) true plant
     train_loss = make_loss(spec, nominal, spec.train)
@@ -333,14 +347,23 @@ def tune(spec: TuneSpec, progress: bool = True):
     theta = encode(start, spec)
     state = optimizer.init(theta)
     history, t0 = [], time.perf_counter()
+    best = (math.inf, theta)
+    first = 0
+    if state_path and os.path.exists(state_path):
+        if not resume:
+            raise DcjaxError(f"{state_path} holds an unfinished tune: pass --resume to continue "
+                             "it, or choose another --out")
+        first, theta, state, history, best = _load_state(state_path, theta, state)
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=spec.optimizer["iterations"], desc=f"tune {spec.name}", unit="it")
-    best = (math.inf, theta)
+        bar = tqdm(total=spec.optimizer["iterations"], initial=first, desc=f"tune {spec.name}",
+                   unit="it")
     compile_s = None
-    for it in range(spec.optimizer["iterations"]):
+    for it in range(first, spec.optimizer["iterations"]):
+        if stop_after is not None and it - first >= stop_after:
+            return None
         t_it = time.perf_counter()
         value, grad = step_fn(theta)
         value = float(value)
@@ -354,6 +377,8 @@ def tune(spec: TuneSpec, progress: bool = True):
                         "finite": finite, **values_now})
         updates, state = optimizer.update(grad, state, theta)
         theta = optax.apply_updates(theta, updates)
+        if state_path:
+            _save_state(state_path, it, theta, state, history, best)
         if bar is not None:
             bar.set_postfix(rmse_cm=f"{value * 100:.3f}")
             bar.update(1)
@@ -417,14 +442,17 @@ def plot_convergence(result: dict, out_file: str) -> None:
     plt.close(fig)
 
 
-def run_tune_file(path: str, out_dir: str | None = None, progress: bool = True) -> dict:
+def run_tune_file(path: str, out_dir: str | None = None, progress: bool = True,
+                  resume: bool = False) -> dict:
     """The `dcjax tune` command."""
-    from dcjax.sweep import atomic_write
-
     spec = load_tune(path)
     out_dir = out_dir or os.path.join("results", spec.name)
     os.makedirs(out_dir, exist_ok=True)
-    result = tune(spec, progress=progress)
+    if os.path.exists(os.path.join(out_dir, "tune.json")) and not resume:
+        raise DcjaxError(f"{out_dir} already holds a finished tune (tune.json): choose another "
+                         "--out or delete it")
+    result = tune(spec, progress=progress, state_path=os.path.join(out_dir, "tune_state.json"),
+                  resume=resume)
     atomic_write(os.path.join(out_dir, "tune.json"), json.dumps(result, indent=1))
     plot_convergence(result, os.path.join(out_dir, "convergence.png"))
     print(f"{spec.name}: train RMSE {result['initial_rmse_m']['train'] * 100:.3f} → "

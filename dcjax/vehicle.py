@@ -14,7 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcjax.errors import DcjaxError, check_nonnegative, check_positive, check_shape
+from dcjax.errors import (DcjaxError, check_nonnegative, check_positive, check_scalar,
+                          check_shape)
 
 GRAVITY = 9.81  # m/s², world z up: g = (0, 0, -GRAVITY)
 
@@ -63,6 +64,11 @@ def make_vehicle(*, mass, inertia, arm, kappa, thrust_to_weight, motor_gain, mix
                  position_delay, drag_coeff=0.0, name="custom", position_hz=100.0,
                  attitude_hz=500.0, mixer_hz=500.0, dtype=jnp.float32) -> Vehicle:
     """Validated constructor; see `Vehicle` for meaning and units. Raises DcjaxError."""
+    for label, value in (("mass", mass), ("arm", arm), ("kappa", kappa),
+                         ("thrust_to_weight", thrust_to_weight), ("motor_gain", motor_gain),
+                         ("mixer_delay", mixer_delay), ("position_delay", position_delay),
+                         ("drag_coeff", drag_coeff)):
+        check_scalar(label, value)
     check_positive("mass", mass, "kg")
     inertia = np.asarray(inertia, dtype=np.float64)
     if inertia.shape == (3, 3):
