@@ -444,9 +444,15 @@ def run_sweep(spec: SweepSpec, out_dir: str, resume: bool = False, progress: boo
     wall = time.perf_counter() - t_start
     if stop_after_chunks is not None and len(todo) > stop_after_chunks:
         return {"complete": False}
-    atomic_write(os.path.join(out_dir, f"done_{pid}.json"), json.dumps(
-        {"wall_s": wall, "compile_s": compile_s, "compilations": counter.count - compile_before,
-         "programs": len(programs), "rollouts": sum(c.stop - c.start for c in todo)}))
+    run = {"wall_s": wall, "compile_s": compile_s, "compilations": counter.count - compile_before,
+           "programs": len(programs), "rollouts": sum(c.stop - c.start for c in todo)}
+    done_path = os.path.join(out_dir, f"done_{pid}.json")
+    if os.path.exists(done_path):            # a resumed run adds to what the earlier runs did
+        with open(done_path) as f:
+            earlier = json.load(f)
+        run = {k: earlier.get(k, 0) + v for k, v in run.items()}
+        run["resumed_runs"] = earlier.get("resumed_runs", 0) + 1
+    atomic_write(done_path, json.dumps(run))
     if pid != 0:
         return {"complete": True}
     _wait_for_processes(out_dir, nproc, chunks)
@@ -538,7 +544,8 @@ def finalize(spec: SweepSpec, out_dir: str, chunks, nproc: int = 1) -> dict:
         "name": spec.name, "config": spec.raw, "sim_config": dataclasses.asdict(spec.config),
         "dcjax_version": __version__, "jax_version": jax.__version__,
         "devices": [str(d.device_kind) for d in jax.local_devices()],
-        "processes": nproc, "rollouts": spec.n_rollouts, "rollouts_this_run": done_now,
+        "processes": nproc, "rollouts": spec.n_rollouts, "rollouts_run": done_now,
+        "resumed_runs": max(r.get("resumed_runs", 0) for r in runs),
         "physics_steps_per_rollout": steps, "chunk_size": chunks[0].stop - chunks[0].start,
         "chunks": len(chunks), "wall_s": wall, "compile_s": max(r["compile_s"] for r in runs),
         "xla_compilations": sum(r["compilations"] for r in runs),

@@ -58,7 +58,8 @@ def plot_heatmaps(spec, rows, x_axis, y_axis, out_file):
     panels = [(v, t, c) for v, t in _panels(spec) for c in spec.controllers]
     ncol = len(spec.controllers)
     nrow = len(panels) // ncol
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.6 * nrow), squeeze=False)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.4 * nrow), squeeze=False,
+                             constrained_layout=True)
     xs = np.unique(spec.points[x_axis])
     ys = np.unique(spec.points[y_axis])
     finite = [float(r["rmse_m"]) * 100 for r in rows if r["diverged"] == "false"]
@@ -76,8 +77,8 @@ def plot_heatmaps(spec, rows, x_axis, y_axis, out_file):
         ax.set_facecolor("0.6")
         mesh = ax.pcolormesh(xs * 1e3, ys * 1e3, np.ma.masked_invalid(grid), shading="nearest",
                              norm=LogNorm(vmin=max(vmin, 1e-3), vmax=vmax), cmap="viridis")
-        ax.set(title=f"{v} {t}: {CONTROLLER_LABELS[c]}", xlabel=f"{x_axis} [ms]",
-               ylabel=f"{y_axis} [ms]")
+        ax.set(title=f"{v} {t}: {CONTROLLER_LABELS[c]}", xlabel=f"plant {x_axis} [ms]",
+               ylabel=f"plant {y_axis} [ms]")
     fig.colorbar(mesh, ax=axes, label="RMSE [cm] (grey: diverged)")
     fig.savefig(out_file, dpi=110)
     plt.close(fig)

@@ -93,9 +93,12 @@ def test_interrupted_sweep_resumes_without_loss_or_duplicates(tmp_path):
     part = str(tmp_path / "part")
     assert run_sweep(spec, part, progress=False, stop_after_chunks=2) == {"complete": False}
     assert not os.path.exists(os.path.join(part, "results.csv"))
-    run_sweep(spec, part, resume=True, progress=False)
+    meta = run_sweep(spec, part, resume=True, progress=False)
     assert (tmp_path / "full" / "results.csv").read_text() == \
         (tmp_path / "part" / "results.csv").read_text()
+    assert meta["rollouts_run"] == spec.n_rollouts and meta["resumed_runs"] == 1
+    again = run_sweep(spec, part, resume=True, progress=False)   # nothing left: nothing lost
+    assert again["rollouts_run"] == spec.n_rollouts and again["wall_s"] >= meta["wall_s"]
 
 
 def test_kill_minus_9_mid_sweep_then_resume_equals_uninterrupted(tmp_path):
