@@ -125,17 +125,24 @@ def bench_gradient(batch, mode, config, repeats, progress=print):
             return jax.vmap(lambda e: jax.jvp(lambda q: loss(q, v, c, t), (p,), (e,))[1])(basis)
     else:
         grad = jax.grad(loss)
+    from jax.sharding import NamedSharding, PartitionSpec
+
     vehicles, ctrls, trajs = _inputs(batch, cfg.jnp_dtype, "comb_dc")
     ctrl = jax.tree.map(lambda x: x[0], ctrls)
     params = jnp.ones(4, cfg.jnp_dtype)
-    fn = jax.jit(grad)
+    sharding, n_dev = _sharding(batch)            # rollouts sharded, parameters replicated
+    replicated = NamedSharding(sharding.mesh, PartitionSpec())
+    fn = jax.jit(grad, in_shardings=(replicated, sharding, replicated, sharding),
+                 out_shardings=replicated)
+    args = (jax.device_put(params, replicated), jax.device_put(vehicles, sharding),
+            jax.device_put(ctrl, replicated), jax.device_put(trajs, sharding))
     t0 = time.perf_counter()
-    compiled = fn.lower(params, vehicles, ctrl, trajs).compile()
+    compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
     steps = loop_structure(crazyflie(), cfg).n_steps
-    times = _time(compiled, (params, vehicles, ctrl, trajs), repeats)
+    times = _time(compiled, args, repeats)
     rec = _record("comb_dc", batch, cfg.dtype, mode, steps, times, compile_s,
-                  _peak_mb(compiled), 1)
+                  _peak_mb(compiled), n_dev)
     progress(f"  {mode} {cfg.dtype} batch {batch:>5} comb_dc "
              f"{rec['rollout_steps_per_s']:.3g} rollout-steps/s, peak {rec['peak_mem_mb']:.0f} MB")
     return rec

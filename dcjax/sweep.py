@@ -460,24 +460,24 @@ def run_sweep(spec: SweepSpec, out_dir: str, resume: bool = False, progress: boo
 
 
 def _warn_infeasible(spec: SweepSpec, vehicle: Vehicle):
+    """Warn when the sweep's most aggressive path needs more thrust than the vehicle has."""
     import warnings
 
+    size = spec.points.get("size_scale", np.ones(spec.n_points))
+    speed = spec.points.get("speed_scale", np.ones(spec.n_points))
     for family in spec.trajectories:
-        worst = 0.0
-        idx = np.arange(spec.n_points)
-        kw = {k: spec.points.get(k, np.full(spec.n_points, v))[idx]
+        kw = {k: spec.points.get(k, np.full(spec.n_points, v))
               for k, v in DEFAULT_PATH[family].items()}
-        size = spec.points.get("size_scale", np.ones(spec.n_points))
-        kw["period"] = kw["period"] / spec.points.get("speed_scale", np.ones(spec.n_points))
+        period = kw["period"] / speed
         if family == "circle":
-            leaves = circle_leaves(kw["radius"] * size, kw["period"], kw["altitude"])
+            leaves = circle_leaves(kw["radius"] * size, period, kw["altitude"])
         else:
-            leaves = figure_eight_leaves(kw["width"] * size, kw["height"] * size, kw["period"],
+            leaves = figure_eight_leaves(kw["width"] * size, kw["height"] * size, period,
                                          kw["altitude"])
-        # The most aggressive point: largest amplitude·ω².
+        # The most aggressive point: the largest amplitude·ω².
         k = int(np.argmax(np.max(leaves["amplitude"] * leaves["omega"] ** 2, axis=1)))
-        traj = Trajectory(**{n: v[k] for n, v in leaves.items()})
-        worst = peak_thrust_to_weight(traj, min(spec.config.duration, 20.0))
+        worst = peak_thrust_to_weight(Trajectory(**{n: v[k] for n, v in leaves.items()}),
+                                      min(spec.config.duration, 20.0))
         if worst > float(vehicle.thrust_to_weight):
             warnings.warn(f"{family}: the most aggressive path needs a peak thrust-to-weight of "
                           f"{worst:.2f}, above the {vehicle.name}'s "
@@ -544,6 +544,8 @@ def finalize(spec: SweepSpec, out_dir: str, chunks, nproc: int = 1) -> dict:
         "name": spec.name, "config": spec.raw, "sim_config": dataclasses.asdict(spec.config),
         "dcjax_version": __version__, "jax_version": jax.__version__,
         "devices": [str(d.device_kind) for d in jax.local_devices()],
+        # rollouts_run, wall_s, compile_s: summed over the runs that finished (a run killed
+        # mid-sweep keeps its finished chunks but cannot record its time)
         "processes": nproc, "rollouts": spec.n_rollouts, "rollouts_run": done_now,
         "resumed_runs": max(r.get("resumed_runs", 0) for r in runs),
         "physics_steps_per_rollout": steps, "chunk_size": chunks[0].stop - chunks[0].start,

@@ -25,15 +25,26 @@ def _panels(spec):
     return [(v, t) for v in spec.vehicles for t in spec.trajectories]
 
 
+def _panel_figure(plt, spec):
+    """One panel per vehicle × trajectory, side by side: (figure, [(axes, vehicle, path)])."""
+    panels = _panels(spec)
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4), squeeze=False)
+    return fig, [(ax, v, t) for ax, (v, t) in zip(axes[0], panels)]
+
+
+def _rows_of(rows, vehicle, trajectory, controller):
+    return [r for r in rows
+            if (r["vehicle"], r["trajectory"], r["controller"]) == (vehicle, trajectory, controller)]
+
+
 def plot_against_axis(spec, rows, axis, out_file):
     """Median RMSE (over the other axes) against one axis, per controller; one panel per
     vehicle × trajectory; diverged rollouts are excluded and counted in the legend."""
     plt = _plt()
-    panels = _panels(spec)
-    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4), squeeze=False)
-    for ax, (v, t) in zip(axes[0], panels):
+    fig, panels = _panel_figure(plt, spec)
+    for ax, v, t in panels:
         for c in spec.controllers:
-            sel = [r for r in rows if (r["vehicle"], r["trajectory"], r["controller"]) == (v, t, c)]
+            sel = _rows_of(rows, v, t, c)
             xs = sorted({float(r[axis]) for r in sel})
             med, n_div = [], 0
             for x in xs:
@@ -68,9 +79,8 @@ def plot_heatmaps(spec, rows, x_axis, y_axis, out_file):
 
     for ax, (v, t, c) in zip(axes.ravel(), panels):
         grid = np.full((len(ys), len(xs)), np.nan)
-        for r in rows:
-            if (r["vehicle"], r["trajectory"], r["controller"]) == (v, t, c) and \
-                    r["diverged"] == "false":
+        for r in _rows_of(rows, v, t, c):
+            if r["diverged"] == "false":
                 i = np.searchsorted(ys, float(r[y_axis]))
                 j = np.searchsorted(xs, float(r[x_axis]))
                 grid[i, j] = float(r["rmse_m"]) * 100
@@ -87,11 +97,10 @@ def plot_heatmaps(spec, rows, x_axis, y_axis, out_file):
 def plot_distribution(spec, rows, out_file):
     """Empirical CDF of RMSE per controller (Monte Carlo); diverged counted in the legend."""
     plt = _plt()
-    panels = _panels(spec)
-    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4), squeeze=False)
-    for ax, (v, t) in zip(axes[0], panels):
+    fig, panels = _panel_figure(plt, spec)
+    for ax, v, t in panels:
         for c in spec.controllers:
-            sel = [r for r in rows if (r["vehicle"], r["trajectory"], r["controller"]) == (v, t, c)]
+            sel = _rows_of(rows, v, t, c)
             ok = np.sort([float(r["rmse_m"]) * 100 for r in sel if r["diverged"] == "false"])
             n_div = len(sel) - len(ok)
             if len(ok):

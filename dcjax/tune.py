@@ -339,9 +339,10 @@ def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
     """
     nominal = controller(spec.controller, PRESETS[spec.vehicle]())   # knows nominal delays only
     known = known_compensation(nominal, spec.plants[0])             # knows the (first) true plant
-    train_loss = make_loss(spec, nominal, spec.train)
+    loss_fn = make_loss(spec, nominal, spec.train)
+    train_loss = jax.jit(loss_fn)
     test_loss = jax.jit(make_loss(spec, nominal, spec.test))
-    step_fn = jax.jit(value_and_grad(train_loss, spec.gradient))
+    step_fn = jax.jit(value_and_grad(loss_fn, spec.gradient))
     optimizer = _optimizer(spec.optimizer)
     start = initial_values(spec, nominal)
     theta = encode(start, spec)
@@ -384,8 +385,8 @@ def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
             bar.update(1)
     if bar is not None:
         bar.close()
-    final_value = float(train_loss(theta)) if spec.gradient == "forward" else None
-    if final_value is None or not math.isfinite(final_value) or final_value > best[0]:
+    final_value = float(train_loss(theta))   # the last step's iterate, not yet evaluated
+    if not math.isfinite(final_value) or final_value > best[0]:
         final_value, theta = best
     wall = time.perf_counter() - t0
     final_values = {p: float(v) for p, v in decode(theta, spec).items()}

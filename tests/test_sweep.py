@@ -96,9 +96,12 @@ def test_interrupted_sweep_resumes_without_loss_or_duplicates(tmp_path):
     meta = run_sweep(spec, part, resume=True, progress=False)
     assert (tmp_path / "full" / "results.csv").read_text() == \
         (tmp_path / "part" / "results.csv").read_text()
-    assert meta["rollouts_run"] == spec.n_rollouts and meta["resumed_runs"] == 1
+    # The interrupted run died before recording its time; its rows are all in results.csv.
+    assert meta["rollouts"] == spec.n_rollouts
+    assert meta["rollouts_run"] == spec.n_rollouts - 2 * spec.chunk_size
     again = run_sweep(spec, part, resume=True, progress=False)   # nothing left: nothing lost
-    assert again["rollouts_run"] == spec.n_rollouts and again["wall_s"] >= meta["wall_s"]
+    assert again["rollouts_run"] == meta["rollouts_run"] and again["resumed_runs"] == 1
+    assert again["wall_s"] >= meta["wall_s"] and again["compile_s"] == meta["compile_s"]
 
 
 def test_kill_minus_9_mid_sweep_then_resume_equals_uninterrupted(tmp_path):
