@@ -28,7 +28,7 @@ from dcjax.errors import (DcjaxError, check_choice, check_positive, check_scalar
                           check_whole_multiple)
 from dcjax.flatness import flat_outputs
 from dcjax.mixer import MixerState, mix
-from dcjax.motors import motor_response
+from dcjax.motors import motor_decay, motor_response
 from dcjax.position import PositionState, position_control
 from dcjax.rate import RateState, rate_control
 from dcjax.rotation import matvec, rotation_to_quat
@@ -251,7 +251,7 @@ def setup(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfi
     dt_pos = dt_att * loops.attitudes_per_position
     cap_f, cap_eta = config.position_delay_capacity, config.mixer_delay_capacity
 
-    decay_half = jnp.exp(-vehicle.motor_gain * (0.5 * dt))
+    decay_half = motor_decay(vehicle.motor_gain, 0.5 * dt)   # e^{-λ_η dt/2}, RK4's mid-step
     # Delays in ticks of the consumer (attitude ticks for Δ_f, physics steps for Δ_η), clamped
     # so a traced value can never read past the buffer (the boundary `check_delays` refuses
     # such values with a clear error).

@@ -72,16 +72,6 @@ def check_nonnegative(name: str, value, unit: str = "") -> np.ndarray:
     return arr
 
 
-def check_range(name: str, value, low: float, high: float, unit: str = "") -> np.ndarray:
-    """Finite and within [low, high] everywhere."""
-    arr = check_finite(name, value)
-    if not np.all((arr >= low) & (arr <= high)):
-        raise DcjaxError(
-            f"{name} must lie in [{low:g}, {high:g}]{(' ' + unit) if unit else ''}, got {show(value)}"
-        )
-    return arr
-
-
 def check_shape(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
     arr = check_finite(name, value)
     if arr.shape != shape:

@@ -170,11 +170,6 @@ def max_rotor_thrust(vehicle: Vehicle):
     return vehicle.thrust_to_weight * vehicle.mass * GRAVITY / 4.0
 
 
-def hover_thrust(vehicle: Vehicle):
-    """Collective thrust that holds hover, N."""
-    return vehicle.mass * GRAVITY
-
-
 def scale_delays(vehicle: Vehicle, scale) -> Vehicle:
     """The plant with every delay-like quantity multiplied by `scale` (SPEC §7.5): Δ_f, Δ_η and
     the motor time constant 1/λ_η (so λ_η is divided by it)."""
