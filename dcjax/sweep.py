@@ -28,7 +28,7 @@ from dcjax.controllers import CONTROLLER_NAMES, controller, known_compensation
 from dcjax.errors import DcjaxError, check_choice, check_keys, check_number
 from dcjax.files import atomic_write, config_name, read_toml
 from dcjax.closed_loop import SimConfig, capacities_for, check_delays, loop_structure, rollout
-from dcjax.trajectory import Trajectory, circle_leaves, figure_eight_leaves, peak_thrust_to_weight
+from dcjax.trajectory import Trajectory, family_leaves, peak_thrust_to_weight
 from dcjax.vehicle import PRESETS, Vehicle
 
 TRAJECTORY_FAMILIES = ("circle", "figure8")
@@ -53,8 +53,6 @@ AXES = {
 }
 POSITIVE_AXES = {"delay_scale", "motor_gain", "comp_lambda_f_xy", "comp_lambda_f_z",
                  "comp_lambda_eta", "radius", "width", "period", "size_scale", "speed_scale"}
-DEFAULT_PATH = {"circle": dict(radius=1.0, period=2.6, altitude=1.0),
-                "figure8": dict(width=1.0, height=0.35, period=4.2, altitude=1.0)}
 TOP_KEYS = {"name", "vehicles", "controllers", "trajectories", "duration", "dt", "seed",
             "compensators", "chunk_size", "integrator", "dtype", "grid", "random",
             "divergence_bound", "description"}
@@ -286,14 +284,8 @@ def build_batch(spec: SweepSpec, vname: str, rows: np.ndarray):
                                                   ("yaw", (4,)))}
     for f, family in enumerate(spec.trajectories):
         sel = traj_idx == f
-        size = pts.get("size_scale", np.ones(n))[sel]
-        kw = {k: pts.get(k, np.full(n, v))[sel] for k, v in DEFAULT_PATH[family].items()}
-        kw["period"] = kw["period"] / pts.get("speed_scale", np.ones(n))[sel]
-        if family == "circle":
-            fam = circle_leaves(kw["radius"] * size, kw["period"], kw["altitude"])
-        else:
-            fam = figure_eight_leaves(kw["width"] * size, kw["height"] * size, kw["period"],
-                                      kw["altitude"])
+        fam = family_leaves(family, **{a: v[sel] for a, v in pts.items()
+                                       if AXES[a][0] == "trajectory"})
         for k in leaves:
             leaves[k][sel] = fam[k]
     trajs = Trajectory(**leaves)
@@ -463,17 +455,11 @@ def _warn_infeasible(spec: SweepSpec, vehicle: Vehicle):
     """Warn when the sweep's most aggressive path needs more thrust than the vehicle has."""
     import warnings
 
-    size = spec.points.get("size_scale", np.ones(spec.n_points))
-    speed = spec.points.get("speed_scale", np.ones(spec.n_points))
     for family in spec.trajectories:
-        kw = {k: spec.points.get(k, np.full(spec.n_points, v))
-              for k, v in DEFAULT_PATH[family].items()}
-        period = kw["period"] / speed
-        if family == "circle":
-            leaves = circle_leaves(kw["radius"] * size, period, kw["altitude"])
-        else:
-            leaves = figure_eight_leaves(kw["width"] * size, kw["height"] * size, period,
-                                         kw["altitude"])
+        leaves = family_leaves(family, **{a: v for a, v in spec.points.items()
+                                          if AXES[a][0] == "trajectory"})
+        leaves = {k: np.broadcast_to(v, (spec.n_points,) + v.shape[-1:]) for k, v in
+                  leaves.items()}
         # The most aggressive point: the largest amplitude·ω².
         k = int(np.argmax(np.max(leaves["amplitude"] * leaves["omega"] ** 2, axis=1)))
         worst = peak_thrust_to_weight(Trajectory(**{n: v[k] for n, v in leaves.items()}),

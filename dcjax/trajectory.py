@@ -112,6 +112,23 @@ def figure_eight_leaves(width, height, period, altitude) -> dict:
                 yaw=np.stack([zero, zero, zero, zero], -1))
 
 
+# The SPEC §5 paths, flown by both vehicles.
+SPEC_PATHS = {"circle": dict(radius=1.0, period=2.6, altitude=1.0),
+              "figure8": dict(width=1.0, height=0.35, period=4.2, altitude=1.0)}
+
+
+def family_leaves(family: str, size_scale=1.0, speed_scale=1.0, **overrides) -> dict:
+    """Leaves of a SPEC path family ("circle" or "figure8"), overrides (radius, width, height,
+    period, altitude) applied, amplitudes × size_scale, period / speed_scale (NumPy, broadcast
+    over any batch shape of the inputs)."""
+    kw = {**SPEC_PATHS[family], **overrides}
+    period = np.asarray(kw["period"], np.float64) / speed_scale
+    if family == "circle":
+        return circle_leaves(np.asarray(kw["radius"]) * size_scale, period, kw["altitude"])
+    return figure_eight_leaves(np.asarray(kw["width"]) * size_scale,
+                               np.asarray(kw["height"]) * size_scale, period, kw["altitude"])
+
+
 def circle(radius=1.0, period=2.6, altitude=1.0, dtype=jnp.float32) -> Trajectory:
     """Horizontal circle of radius m and period s at constant altitude m (constant thrust)."""
     check_positive("radius", radius, "m")

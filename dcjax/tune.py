@@ -33,7 +33,7 @@ from dcjax.closed_loop import SimConfig, capacities_for, check_delays, rollout, 
 from dcjax.controllers import Controller, controller, known_compensation, lead_times
 from dcjax.errors import DcjaxError, check_choice, check_keys, check_number
 from dcjax.files import atomic_write, config_name, read_toml
-from dcjax.trajectory import circle, figure_eight
+from dcjax.trajectory import circle, family_leaves, figure_eight, make_trajectory
 from dcjax.vehicle import PRESETS, scale_delays
 
 LEAD_PARAMS = ("lead_f_xy", "lead_f_z", "lead_eta")
@@ -65,8 +65,6 @@ class TuneSpec:
 
 def _product_trajectories(where, table):
     """families × size_scale × speed_scale around the SPEC paths (the sweep's definition)."""
-    from dcjax.sweep import DEFAULT_PATH
-
     families = table.get("families")
     if not isinstance(families, list) or not families:
         raise DcjaxError(f"{where}.families must be a non-empty list")
@@ -75,17 +73,8 @@ def _product_trajectories(where, table):
     out = []
     for fam in families:
         check_choice(f"{where}.families entry", fam, ("circle", "figure8"))
-        base = DEFAULT_PATH[fam]
-        for size in sizes:
-            for speed in speeds:
-                if fam == "circle":
-                    out.append(circle(radius=base["radius"] * size, period=base["period"] / speed,
-                                      altitude=base["altitude"]))
-                else:
-                    out.append(figure_eight(width=base["width"] * size,
-                                            height=base["height"] * size,
-                                            period=base["period"] / speed,
-                                            altitude=base["altitude"]))
+        out += [make_trajectory(**family_leaves(fam, size, speed))
+                for size in sizes for speed in speeds]
     return out
 
 
