@@ -12,6 +12,7 @@ from dcjax.errors import DcjaxError
 from dcjax.closed_loop import (Metrics, SimConfig, Trace, check_delays, loop_structure, rollout,
                                rollout_trace)
 from dcjax.trajectory import Trajectory, peak_thrust_to_weight
+from dcjax.validation import validate_controller, validate_trajectory, validate_vehicle
 from dcjax.vehicle import Vehicle
 
 _jit_rollout = jax.jit(rollout, static_argnames=("config",))
@@ -30,50 +31,6 @@ def check_feasible(vehicle: Vehicle, traj: Trajectory, config: SimConfig,
             raise DcjaxError(msg)
         warnings.warn(msg, stacklevel=3)
     return need
-
-
-def validate_vehicle(vehicle: Vehicle) -> None:
-    """Re-check a Vehicle's values (e.g. one changed with dataclasses.replace); batched is fine."""
-    from dcjax.errors import check_nonnegative, check_positive
-
-    for name in ("mass", "inertia", "arm", "kappa", "motor_gain"):
-        check_positive(f"vehicle.{name}", np.asarray(getattr(vehicle, name)))
-    for name in ("mixer_delay", "position_delay", "drag_coeff"):
-        check_nonnegative(f"vehicle.{name}", np.asarray(getattr(vehicle, name)), "s" if
-                          "delay" in name else "")
-    tw = np.asarray(vehicle.thrust_to_weight)
-    if not np.all(np.isfinite(tw)) or np.any(tw <= 1.0):
-        raise DcjaxError(f"vehicle.thrust_to_weight must be > 1 (able to hover), got {tw.tolist()}")
-
-
-def validate_controller(ctrl: Controller) -> None:
-    """Gains and compensator estimates: finite, non-negative gains, positive Λ, Δ and lead
-    times >= 0, switches 0 or 1."""
-    from dcjax.controllers import lead_times
-    from dcjax.errors import check_finite, check_nonnegative, check_positive
-
-    for name in ("kp", "kv", "kq", "k_omega"):
-        check_positive(f"controller.{name}", np.asarray(getattr(ctrl, name)))
-    for name in ("ki", "ki_omega", "kd_omega", "comp_delta_f", "comp_delta_eta",
-                 "force_rate_tau", "torque_rate_tau"):
-        check_nonnegative(f"controller.{name}", np.asarray(getattr(ctrl, name)))
-    for name in ("comp_lambda_f", "comp_lambda_eta"):
-        check_positive(f"controller.{name}", np.asarray(getattr(ctrl, name)), "1/s")
-    for name in ("use_flatness", "pos_dc", "mixer_dc"):
-        v = check_finite(f"controller.{name}", np.asarray(getattr(ctrl, name)))
-        if not np.all((v == 0) | (v == 1)):
-            raise DcjaxError(f"controller.{name} is a switch and must be 0 or 1, got {v.tolist()}")
-    tau_f, tau_eta = lead_times(ctrl)
-    check_nonnegative("lead time (Λ_f⁻¹ + Δ_f)", np.asarray(tau_f), "s")
-    check_nonnegative("lead time (Λ_η⁻¹ + Δ_η)", np.asarray(tau_eta), "s")
-
-
-def validate_trajectory(traj: Trajectory) -> None:
-    from dcjax.errors import check_finite, check_nonnegative
-
-    for name in ("center", "amplitude", "phase", "yaw"):
-        check_finite(f"trajectory.{name}", np.asarray(getattr(traj, name)))
-    check_nonnegative("trajectory.omega", np.asarray(traj.omega), "rad/s")
 
 
 def batch_summary(metrics: Metrics) -> dict:

@@ -33,6 +33,7 @@ from dcjax.position import PositionState, position_control
 from dcjax.rate import RateState, rate_control
 from dcjax.rotation import matvec, rotation_to_quat
 from dcjax.trajectory import Trajectory, evaluate, position
+from dcjax.validation import validate_controller, validate_trajectory, validate_vehicle
 from dcjax.vehicle import (GRAVITY, Vehicle, allocation_inverse, allocation_matrix,
                            max_rotor_thrust, wrench_from_thrusts)
 
@@ -427,8 +428,6 @@ def rollout_batch(vehicles: Vehicle, ctrls: Controller, trajs: Trajectory,
 
     Changing any leaf's values never recompiles; only a new batch size or static structure does.
     """
-    from dcjax.api import validate_controller, validate_trajectory, validate_vehicle
-
     validate_vehicle(vehicles)
     validate_controller(ctrls)
     validate_trajectory(trajs)

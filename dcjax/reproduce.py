@@ -3,7 +3,6 @@ analogue, the Fig. 5.3/5.4 analogues and a verdict on each of the claims in SPEC
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os

@@ -21,7 +21,6 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from dcjax.controllers import CONTROLLER_NAMES, controller, known_compensation

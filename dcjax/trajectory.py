@@ -9,7 +9,6 @@ A ω^k sin(ωt + φ + kπ/2), exact at any order.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp

@@ -1,7 +1,6 @@
 """`dcjax reproduce` end to end: files, schema, and claims computed from the numbers."""
 
 import json
-import os
 
 import pytest
 

@@ -1,6 +1,5 @@
 """Autotuning: gradients against finite differences, parameterisation, and optimality."""
 
-import math
 import os
 
 import jax
