@@ -13,112 +13,26 @@ never stores traces; `rollout_trace` also returns the trace of a single rollout 
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from dcjax.attitude import AttitudeCommand, attitude_control
+from dcjax.clock import (LoopStructure, SimConfig, capacities_for, check_delays,  # noqa: F401
+                         loop_structure, max_delay_ticks)
 from dcjax.controllers import Controller
-from dcjax.delay import (delay_line_prefill, delay_line_push, delay_line_read, max_delay_ticks,
+from dcjax.delay import (arrival_ticks, delay_line_prefill, delay_line_push, delay_line_read,
                          split_delay)
 from dcjax.dynamics import INTEGRATORS, RigidBodyState
-from dcjax.errors import (DcjaxError, check_choice, check_positive, check_scalar,
-                          check_whole_multiple)
 from dcjax.flatness import flat_outputs
 from dcjax.mixer import MixerState, mix
-from dcjax.motors import motor_decay, motor_response
+from dcjax.motors import switch_decays, switched_motor_response
 from dcjax.position import PositionState, position_control
 from dcjax.rate import RateState, rate_control
 from dcjax.rotation import matvec, rotation_to_quat
 from dcjax.trajectory import Trajectory, evaluate, position
-from dcjax.validation import validate_controller, validate_trajectory, validate_vehicle
 from dcjax.vehicle import (GRAVITY, Vehicle, allocation_inverse, allocation_matrix,
                            max_rotor_thrust, wrench_from_thrusts)
-
-
-@dataclasses.dataclass(frozen=True)
-class SimConfig:
-    """Everything that sets a shape or the program (static, hashable).
-
-    Attributes:
-        duration: rollout length, s; a whole number of position-loop periods.
-        dt: physics step, s; every loop period must be a whole number of steps.
-        integrator: "rk4" (default, fourth order) or "semi_implicit_euler".
-        dtype: "float32" (default, for throughput) or "float64".
-        position_delay_capacity: ring-buffer slots for Δ_f, in position-loop samples; holds
-            delays up to (capacity - 1)·(attitude ticks per position tick) - 1 attitude ticks.
-        mixer_delay_capacity: ring-buffer slots for Δ_η, in mixer samples; holds delays up to
-            (capacity - 1)·(physics steps per mixer tick) - 1 physics steps.
-        divergence_bound: a rollout whose error exceeds this (m), or is non-finite, is diverged.
-        unroll_inner: unroll the mixer-tick and physics-step scans (faster on CPU).
-        checkpoint: rematerialise each position tick in reverse-mode gradients (jax.checkpoint),
-            so memory holds one carry per position tick instead of every intermediate.
-    """
-
-    duration: float = 10.0
-    dt: float = 1e-3
-    integrator: str = "rk4"
-    dtype: str = "float32"
-    position_delay_capacity: int = 8
-    mixer_delay_capacity: int = 8
-    divergence_bound: float = 1.0
-    unroll_inner: bool = True
-    checkpoint: bool = False
-
-    def __post_init__(self):
-        for name in ("duration", "dt", "divergence_bound"):
-            # stored as a plain float: the config is hashed as a static argument
-            object.__setattr__(self, name, check_scalar(name, getattr(self, name)))
-        check_positive("duration", self.duration, "s")
-        check_positive("dt", self.dt, "s")
-        check_choice("integrator", self.integrator, INTEGRATORS)
-        check_choice("dtype", self.dtype, ("float32", "float64"))
-        for name in ("position_delay_capacity", "mixer_delay_capacity"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 2:
-                raise DcjaxError(f"{name} must be an integer >= 2, got {value!r}")
-        check_positive("divergence_bound", self.divergence_bound, "m")
-
-    @property
-    def jnp_dtype(self):
-        return jnp.dtype(self.dtype)
-
-
-@dataclasses.dataclass(frozen=True)
-class LoopStructure:
-    """Physics steps per mixer tick, mixer ticks per attitude tick, attitude ticks per position
-    tick and position ticks per rollout: the static shape of the nested scan."""
-
-    steps_per_mixer: int
-    mixers_per_attitude: int
-    attitudes_per_position: int
-    position_ticks: int
-
-    @property
-    def steps_per_attitude(self) -> int:
-        return self.steps_per_mixer * self.mixers_per_attitude
-
-    @property
-    def steps_per_position(self) -> int:
-        return self.steps_per_attitude * self.attitudes_per_position
-
-    @property
-    def n_steps(self) -> int:
-        return self.steps_per_position * self.position_ticks
-
-
-def loop_structure(vehicle: Vehicle, config: SimConfig) -> LoopStructure:
-    """Whole-number loop ratios from the vehicle's rates and the physics step; refuses others."""
-    t_mix, t_att, t_pos = 1.0 / vehicle.mixer_hz, 1.0 / vehicle.attitude_hz, 1.0 / vehicle.position_hz
-    steps_per_mixer = check_whole_multiple("mixer period 1/mixer_hz", t_mix, config.dt, "dt")
-    mixers = check_whole_multiple("attitude period 1/attitude_hz", t_att, t_mix,
-                                  "the mixer period")
-    attitudes = check_whole_multiple("position period 1/position_hz", t_pos, t_att,
-                                     "the attitude period")
-    ticks = check_whole_multiple("duration", config.duration, t_pos, "the position period")
-    return LoopStructure(steps_per_mixer, mixers, attitudes, ticks)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -227,9 +141,10 @@ class Constants:
     alloc: jax.Array
     alloc_inv: jax.Array
     eta_max: jax.Array
-    decays: tuple          # e^{-λ_η s} for s = 0, dt/2, dt (the RK4 stage times)
-    delay_f: tuple         # Δ_f as (whole, fraction) attitude ticks
-    delay_eta: tuple       # Δ_η as (whole, fraction) physics steps
+    decays: tuple          # motors' switch_decays at s = 0, dt/2, dt (the RK4 stage times)
+    delay_f: tuple         # Δ_f as the (whole, fraction) attitude ticks the read uses
+    delay_eta_start: tuple  # Δ_η read of the command in effect at a step's start, physics steps
+    delay_eta_end: tuple    # ... and of the one in effect after the in-step switch
 
 
 jax.tree_util.register_dataclass(
@@ -246,24 +161,35 @@ def setup(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfi
     dtype = config.jnp_dtype
     vehicle, ctrl, traj = _cast(vehicle, dtype), _cast(ctrl, dtype), _cast(traj, dtype)
     loops = loop_structure(vehicle, config)
-    dt = config.dt
-    dt_mix = dt * loops.steps_per_mixer
-    dt_att = dt_mix * loops.mixers_per_attitude
-    dt_pos = dt_att * loops.attitudes_per_position
+    dt, dt_mix, dt_pos = config.dt, loops.dt_mixer, loops.dt_position
     cap_f, cap_eta = config.position_delay_capacity, config.mixer_delay_capacity
 
-    decay_half = motor_decay(vehicle.motor_gain, 0.5 * dt)   # e^{-λ_η dt/2}, RK4's mid-step
     # Delays in ticks of the consumer (attitude ticks for Δ_f, physics steps for Δ_η), clamped
     # so a traced value can never read past the buffer (the boundary `check_delays` refuses
     # such values with a clear error).
-    max_f = max_delay_ticks(cap_f, loops.attitudes_per_position)
-    max_eta = max_delay_ticks(cap_eta, loops.steps_per_mixer)
+    ticks_f = jnp.clip(vehicle.position_delay / loops.dt_attitude, 0.0,
+                       max_delay_ticks(cap_f, loops.attitudes_per_position))
+    ticks_eta = jnp.clip(vehicle.mixer_delay / dt, 0.0,
+                         max_delay_ticks(cap_eta, loops.steps_per_mixer))
+    if config.delay_read == "exact":
+        # Δ_f: the attitude loop samples, so a packet counts from its first tick after arrival.
+        # Δ_η: at step n the command sent n - Δ_η/dt steps ago arrives σ = frac·dt into the
+        # step; before it the previous command (one whole step further back) is in effect.
+        delay_f = arrival_ticks(ticks_f)
+        whole, frac = split_delay(ticks_eta)
+        zero_frac = jnp.zeros_like(frac)
+        delay_eta_start = (whole + (frac > 0).astype(whole.dtype), zero_frac)
+        delay_eta_end = (whole, zero_frac)
+        switch_at = frac * dt
+    else:
+        delay_f = split_delay(ticks_f)
+        delay_eta_start = delay_eta_end = split_delay(ticks_eta)
+        switch_at = jnp.zeros_like(ticks_eta)
     consts = Constants(
         alloc=allocation_matrix(vehicle), alloc_inv=allocation_inverse(vehicle),
         eta_max=max_rotor_thrust(vehicle),
-        decays=(jnp.ones_like(decay_half), decay_half, decay_half * decay_half),
-        delay_f=split_delay(jnp.clip(vehicle.position_delay / dt_att, 0.0, max_f)),
-        delay_eta=split_delay(jnp.clip(vehicle.mixer_delay / dt, 0.0, max_eta)))
+        decays=tuple(switch_decays(vehicle.motor_gain, s, switch_at) for s in (0.0, 0.5 * dt, dt)),
+        delay_f=delay_f, delay_eta_start=delay_eta_start, delay_eta_end=delay_eta_end)
 
     sample_times_f = -jnp.arange(cap_f).astype(dtype) * dt_pos
     history_f = jax.vmap(lambda t: reference_packet(vehicle, ctrl, traj, t, dt_pos))(
@@ -296,23 +222,24 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
     (vehicle, ctrl, traj), carry, consts = setup(vehicle, ctrl, traj, config)
     dtype = config.jnp_dtype
     loops = loop_structure(vehicle, config)
-    dt = config.dt
-    dt_mix = dt * loops.steps_per_mixer
-    dt_pos = dt_mix * loops.mixers_per_attitude * loops.attitudes_per_position
+    dt, dt_mix, dt_pos = config.dt, loops.dt_mixer, loops.dt_position
     alloc_inv, eta_max, decays = consts.alloc_inv, consts.eta_max, consts.decays
-    delay_f, delay_eta = consts.delay_f, consts.delay_eta
     integrate = INTEGRATORS[config.integrator]
     bound_sq = config.divergence_bound**2
 
     def physics_step(c: Carry, _):
-        u_delayed = delay_line_read(c.motor_line, c.step, delay_eta, loops.steps_per_mixer)
+        u_start = delay_line_read(c.motor_line, c.step, consts.delay_eta_start,
+                                  loops.steps_per_mixer)
+        u_delayed = delay_line_read(c.motor_line, c.step, consts.delay_eta_end,
+                                    loops.steps_per_mixer)
 
         def wrench_at(stage):
-            w = wrench_from_thrusts(vehicle, motor_response(c.eta, u_delayed, decays[stage]))
+            eta = switched_motor_response(c.eta, u_start, u_delayed, decays[stage])
+            w = wrench_from_thrusts(vehicle, eta)
             return w[0], w[1:]
 
         body = integrate(vehicle, c.body, wrench_at, dt)
-        eta = motor_response(c.eta, u_delayed, decays[2])
+        eta = switched_motor_response(c.eta, u_start, u_delayed, decays[2])
         step = c.step + 1
         t = step.astype(dtype) * dt
         p_d = position(traj, t)
@@ -337,8 +264,8 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
                             unroll=config.unroll_inner)
 
     def attitude_tick(c: Carry, _):
-        packet = delay_line_read(c.force_line, c.step // loops.steps_per_attitude, delay_f,
-                                 loops.attitudes_per_position)
+        packet = delay_line_read(c.force_line, c.step // loops.steps_per_attitude,
+                                 consts.delay_f, loops.attitudes_per_position)
         c = dataclasses.replace(c, command=attitude_control(packet, c.body))
         return jax.lax.scan(mixer_tick, c, length=loops.mixers_per_attitude,
                             unroll=config.unroll_inner)
@@ -379,60 +306,6 @@ def rollout_trace(vehicle: Vehicle, ctrl: Controller, traj: Trajectory,
                   config: SimConfig = SimConfig()) -> tuple[Metrics, Trace]:
     """Like `rollout`, also returning the trace sampled after every physics step."""
     return _simulate(vehicle, ctrl, traj, config, record=True)
-
-
-def check_delays(vehicle: Vehicle, config: SimConfig) -> None:
-    """Refuse plant delays (possibly batched) that do not fit the ring buffers' capacity."""
-    loops = loop_structure(vehicle, config)
-    dt_att = config.dt * loops.steps_per_attitude
-    checks = (("position_delay", vehicle.position_delay, dt_att,
-               max_delay_ticks(config.position_delay_capacity, loops.attitudes_per_position),
-               "position_delay_capacity", config.position_delay_capacity, "attitude ticks"),
-              ("mixer_delay", vehicle.mixer_delay, config.dt,
-               max_delay_ticks(config.mixer_delay_capacity, loops.steps_per_mixer),
-               "mixer_delay_capacity", config.mixer_delay_capacity, "physics steps"))
-    for name, value, tick, most, cap_name, cap, unit in checks:
-        arr = np.asarray(value, dtype=np.float64)
-        if not np.all(np.isfinite(arr)) or np.any(arr < 0):
-            raise DcjaxError(f"{name} must be finite and >= 0 s, got {arr.tolist()}")
-        worst = float(np.max(arr))
-        if worst / tick > most + 1e-6:
-            raise DcjaxError(
-                f"{name} = {worst:g} s is {worst / tick:g} {unit}, beyond the ring buffer "
-                f"(SimConfig.{cap_name} = {cap} holds at most {most} {unit} = "
-                f"{most * tick:g} s); raise {cap_name}")
-
-
-def capacities_for(vehicle: Vehicle, config: SimConfig, position_delay: float,
-                   mixer_delay: float) -> SimConfig:
-    """`config` with ring buffers at least large enough for the given delays (s)."""
-    loops = loop_structure(vehicle, config)
-    dt_att = config.dt * loops.steps_per_attitude
-    need_f = int(np.ceil(position_delay / dt_att - 1e-6))
-    need_eta = int(np.ceil(mixer_delay / config.dt - 1e-6))
-    cap_f = -(-(need_f + 1) // loops.attitudes_per_position) + 1
-    cap_eta = -(-(need_eta + 1) // loops.steps_per_mixer) + 1
-    return dataclasses.replace(
-        config, position_delay_capacity=max(config.position_delay_capacity, cap_f),
-        mixer_delay_capacity=max(config.mixer_delay_capacity, cap_eta))
-
-
-@functools.partial(jax.jit, static_argnames=("config",))
-def _batch(vehicles, ctrls, trajs, config):
-    return jax.vmap(rollout, in_axes=(0, 0, 0, None))(vehicles, ctrls, trajs, config)
-
-
-def rollout_batch(vehicles: Vehicle, ctrls: Controller, trajs: Trajectory,
-                  config: SimConfig = SimConfig()) -> Metrics:
-    """Many rollouts in one compiled call: every leaf carries a leading batch axis (see `stack`).
-
-    Changing any leaf's values never recompiles; only a new batch size or static structure does.
-    """
-    validate_vehicle(vehicles)
-    validate_controller(ctrls)
-    validate_trajectory(trajs)
-    check_delays(vehicles, config)
-    return _batch(vehicles, ctrls, trajs, config)
 
 
 def stack(items):

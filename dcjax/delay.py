@@ -1,12 +1,16 @@
-"""Transport delays as fixed-capacity ring buffers that live in the scan carry (SPEC §3).
+"""Transport delays as fixed-capacity ring buffers that live in the scan carry (docs/model.md §3).
 
 A delayed signal here is always sample-and-hold: its producer loop pushes one sample per tick,
 and a faster consumer loop reads it `delay` of its own ticks late. The buffer stores samples at
 the producer's rate (the rate the signal really changes), so it is short and written rarely;
 the read maps the consumer's tick back to producer slots. With r consumer ticks per producer
 tick, the held signal at consumer tick k is sample floor(k / r); delayed by d = n + f consumer
-ticks (n whole, 0 <= f < 1) it reads (1 - f)·held(k - n) + f·held(k - n - 1): exact at whole
-ticks, and in between a linear interpolation that keeps d continuous and differentiable.
+ticks (n whole, 0 <= f < 1) the read `(n, f)` gives (1 - f)·held(k - n) + f·held(k - n - 1).
+
+Which (n, f) a rollout reads with is the delay semantics (`dcjax.clock`): `arrival_ticks` is
+the exact arrival at a sampling consumer (f = 0, n rounded up), `split_delay` the linear
+interpolation between taps, and the motors' sub-step switch reads both neighbouring taps whole
+(`dcjax.closed_loop`).
 
 The capacity is static (it sets the buffer's shape); the delay is traced, so a vmap over delays
 never recompiles. The read is a one-hot weighted sum over the buffer, not a gather, which keeps
@@ -17,16 +21,26 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-
-def max_delay_ticks(capacity: int, ticks_per_slot: int = 1) -> int:
-    """The longest delay, in consumer ticks, that a buffer of `capacity` producer slots holds."""
-    return (capacity - 1) * ticks_per_slot - 1
+from dcjax.clock import TICK_TOL
 
 
 def split_delay(delay_ticks):
-    """(n, f): whole and fractional consumer ticks of a delay (computed once per rollout)."""
-    whole = jnp.floor(delay_ticks)
-    return whole.astype(jnp.int32), delay_ticks - whole
+    """(n, f): whole and fractional consumer ticks of a delay (computed once per rollout).
+
+    A delay within TICK_TOL of a whole tick is that tick (f = 0), so float32 round-off in Δ/T
+    never turns a whole-tick delay into a blend with the next tap.
+    """
+    whole = jnp.floor(delay_ticks + TICK_TOL)
+    frac = delay_ticks - whole
+    frac = jnp.where(frac > TICK_TOL, frac, jnp.zeros_like(frac))
+    return whole.astype(jnp.int32), frac
+
+
+def arrival_ticks(delay_ticks):
+    """(n, 0) with n = ceil(delay): a sampling consumer uses a packet from its first tick at or
+    after the arrival t + Δ, i.e. the delay rounded up to whole consumer ticks."""
+    whole = jnp.ceil(delay_ticks - TICK_TOL)
+    return whole.astype(jnp.int32), jnp.zeros_like(delay_ticks)
 
 
 def delay_line_prefill(history, capacity: int):
@@ -48,7 +62,7 @@ def delay_line_push(buffer, producer_tick, value):
 def delay_line_read(buffer, consumer_tick, delay, ticks_per_slot: int = 1):
     """The held signal `delay` = (n, f) consumer ticks before `consumer_tick` (see module doc).
 
-    Valid for n + f <= max_delay_ticks(capacity, ticks_per_slot).
+    Valid for n + f <= clock.max_delay_ticks(capacity, ticks_per_slot).
     """
     whole, frac = delay
     capacity = buffer.shape[0]

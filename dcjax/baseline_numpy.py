@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from dcjax.closed_loop import SimConfig, loop_structure, setup
+from dcjax.clock import SimConfig, loop_structure
+from dcjax.closed_loop import setup
 from dcjax.vehicle import GRAVITY
 
 EPS = 1e-12
@@ -75,9 +76,10 @@ def simulate_casc_pid(vehicle, ctrl, traj, carry, consts, loops, dt):
     m, j = vehicle.mass, vehicle.inertia
     p = {"drag": vehicle.drag_coeff}
     b, b_inv, eta_max = consts.alloc, consts.alloc_inv, consts.eta_max
-    d0, d_half, d_full = consts.decays
+    decays = consts.decays          # per RK4 stage: e^{-λ min(s,σ)}, e^{-λ (s-σ)⁺}
     nf, ff = consts.delay_f[0].astype(np.int64), consts.delay_f[1]
-    ne, fe = consts.delay_eta[0].astype(np.int64), consts.delay_eta[1]
+    ns, fs = consts.delay_eta_start[0].astype(np.int64), consts.delay_eta_start[1]
+    ne, fe = consts.delay_eta_end[0].astype(np.int64), consts.delay_eta_end[1]
     dt_mix = dt * loops.steps_per_mixer
     dt_pos = dt_mix * loops.mixers_per_attitude * loops.attitudes_per_position
     body = carry.body
@@ -135,9 +137,14 @@ def simulate_casc_pid(vehicle, ctrl, traj, carry, consts, loops, dt):
             wrench = np.concatenate([thrust[:, None], torque], 1)
             u = np.clip(np.einsum("bij,bj->bi", b_inv, wrench), 0.0, eta_max[:, None])
             u_line[:, (k // loops.steps_per_mixer) % u_line.shape[1]] = u
-        u_d = _read(u_line, k, ne, fe, loops.steps_per_mixer)   # Δ_η, then the motors
-        wr = [np.einsum("bij,bj->bi", b, u_d + dec[:, None] * (eta - u_d))
-              for dec in (d0, d_half, d_full)]
+        # Δ_η: the command in effect at the step's start, and the one that arrives inside it
+        u_s = _read(u_line, k, ns, fs, loops.steps_per_mixer)
+        u_d = _read(u_line, k, ne, fe, loops.steps_per_mixer)
+
+        def motors(before, after):
+            return u_d + after[:, None] * (u_s + before[:, None] * (eta - u_s) - u_d)
+
+        wr = [np.einsum("bij,bj->bi", b, motors(*dec)) for dec in decays]
         state = (pos, vel, quat, om)
         k1 = _deriv(p, m, j, state, wr[0][:, 0], wr[0][:, 1:])
         k2 = _deriv(p, m, j, tuple(s + 0.5 * dt * d for s, d in zip(state, k1)),
@@ -149,7 +156,7 @@ def simulate_casc_pid(vehicle, ctrl, traj, carry, consts, loops, dt):
         pos, vel, quat, om = (s + (a + 2 * bb + 2 * cc + d) * (dt / 6)
                               for s, a, bb, cc, d in zip(state, k1, k2, k3, k4))
         quat = quat / _norm(quat)
-        eta = u_d + d_full[:, None] * (eta - u_d)
+        eta = motors(*decays[2])
         t = (k + 1) * dt
         sq = np.sum((pos - (ctr + amp * np.sin(omg * t + ph))) ** 2, 1)
         sum_sq += sq
