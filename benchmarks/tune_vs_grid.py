@@ -49,7 +49,7 @@ def main(argv=None):
     lead_eta = np.geomspace(lo_eta, hi_eta, args.points)
     sweep_raw = {
         "name": "tune_vs_grid", "vehicles": [spec.vehicle], "controllers": [spec.controller],
-        "trajectories": raw["train"]["families"], "duration": spec.config.duration,
+        "trajectories": raw["train"]["trajectories"], "duration": spec.config.duration,
         "compensators": "known", "chunk_size": 2048,
         "grid": {"comp_lambda_f_xy": (1.0 / (lead_f - d_f)).tolist(),
                  "comp_lambda_f_z": (1.0 / (lead_f - d_f)).tolist(),

@@ -16,9 +16,10 @@ from dcjax.controllers import (CONTROLLER_LABELS, CONTROLLER_NAMES, Controller, 
                                casc_pid, comb_dc, controller, diff_flat, lead_times, mixer_dc,
                                pos_dc)
 from dcjax.errors import DcjaxError
-from dcjax.closed_loop import (Metrics, SimConfig, Trace, check_delays, rollout, rollout_batch,
-                            rollout_trace, stack)
-from dcjax.api import batch_summary, simulate, simulate_trace
+from dcjax.clock import SimConfig, check_delays
+from dcjax.closed_loop import Metrics, Trace, rollout, rollout_trace, stack
+from dcjax.api import batch_summary, rollout_batch, simulate, simulate_trace
+from dcjax.vehicle_file import load_vehicle, vehicle_toml
 from dcjax.trajectory import Trajectory, circle, figure_eight, hover, make_trajectory
 from dcjax.vehicle import Vehicle, crazyflie, intel_aero, make_vehicle
 
@@ -28,6 +29,7 @@ __all__ = [
     "CONTROLLER_LABELS", "CONTROLLER_NAMES", "Controller", "batch_summary", "DcjaxError", "GainSet", "Metrics",
     "SimConfig", "Trace", "Trajectory", "Vehicle", "casc_pid", "check_delays", "circle",
     "comb_dc", "controller", "crazyflie", "diff_flat", "figure_eight", "hover", "intel_aero",
-    "lead_times", "make_trajectory", "make_vehicle", "mixer_dc", "pos_dc", "rollout",
-    "rollout_batch", "rollout_trace", "simulate", "simulate_trace", "stack",
+    "lead_times", "load_vehicle", "make_trajectory", "make_vehicle", "mixer_dc", "pos_dc",
+    "rollout", "rollout_batch", "rollout_trace", "simulate", "simulate_trace", "stack",
+    "vehicle_toml",
 ]

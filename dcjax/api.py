@@ -9,8 +9,9 @@ import numpy as np
 
 from dcjax.controllers import Controller
 from dcjax.errors import DcjaxError
-from dcjax.closed_loop import (Metrics, SimConfig, Trace, check_delays, loop_structure, rollout,
-                               rollout_trace)
+from dcjax import runner
+from dcjax.clock import SimConfig, check_delays, loop_structure
+from dcjax.closed_loop import Metrics, Trace, rollout, rollout_trace
 from dcjax.trajectory import Trajectory, peak_thrust_to_weight
 from dcjax.validation import validate_controller, validate_trajectory, validate_vehicle
 from dcjax.vehicle import Vehicle
@@ -36,14 +37,13 @@ def check_feasible(vehicle: Vehicle, traj: Trajectory, config: SimConfig,
 def batch_summary(metrics: Metrics) -> dict:
     """Statistics of a batch that never average a diverged rollout in: counts, and the mean,
     median and max RMSE over the rollouts that did not diverge (m)."""
-    rmse = np.asarray(metrics.rmse, np.float64)
-    ok = ~np.asarray(metrics.diverged) & np.isfinite(rmse)
+    rmse = np.asarray(metrics.rmse, np.float64).ravel()
+    ok = ~np.asarray(metrics.diverged).ravel()     # Metrics.diverged covers non-finite RMSE
     kept = rmse[ok]
+    stat = lambda f: float(f(kept)) if kept.size else None  # noqa: E731
     return {"rollouts": int(rmse.size), "diverged": int(rmse.size - ok.sum()),
-            "excluded_from_stats": int(rmse.size - ok.sum()),
-            "mean_rmse_m": float(kept.mean()) if kept.size else None,
-            "median_rmse_m": float(np.median(kept)) if kept.size else None,
-            "max_rmse_m": float(kept.max()) if kept.size else None}
+            "mean_rmse_m": stat(np.mean), "median_rmse_m": stat(np.median),
+            "p95_rmse_m": stat(lambda x: np.percentile(x, 95)), "max_rmse_m": stat(np.max)}
 
 
 def _validate(vehicle, ctrl, traj, config):
@@ -77,3 +77,20 @@ def simulate_trace(vehicle: Vehicle, ctrl: Controller, traj: Trajectory,
     _validate(vehicle, ctrl, traj, config)
     check_feasible(vehicle, traj, config, strict_feasibility)
     return _jit_rollout_trace(vehicle, ctrl, traj, config=config)
+
+
+def rollout_batch(vehicles: Vehicle, ctrls: Controller, trajs: Trajectory,
+                  config: SimConfig = SimConfig(), devices=None,
+                  chunk_size: int | None = None) -> Metrics:
+    """Many rollouts in one compiled call: every leaf carries a leading batch axis (see `stack`).
+
+    Validated, then run by `dcjax.runner.run_batch` (sharded over `devices`, default every
+    local device; any batch size). Changing any leaf's values never recompiles; only a new
+    batch size or static structure does. Returns `Metrics` of NumPy arrays.
+    """
+    validate_vehicle(vehicles)
+    validate_controller(ctrls)
+    validate_trajectory(trajs)
+    loop_structure(vehicles, config)
+    return runner.run_batch(vehicles, ctrls, trajs, config, devices=devices,
+                            chunk_size=chunk_size)

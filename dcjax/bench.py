@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import statistics
 import time
 
@@ -21,30 +20,30 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcjax.closed_loop import SimConfig, loop_structure, rollout, stack
+from dcjax import runner
+from dcjax.clock import SimConfig, loop_structure
+from dcjax.closed_loop import rollout, stack
 from dcjax.controllers import CONTROLLER_NAMES, controller
 from dcjax.files import atomic_write
 from dcjax.trajectory import figure_eight
 from dcjax.vehicle import crazyflie
+from dcjax.vocabulary import provenance
 
 FULL_BATCHES = (1, 16, 256, 1024, 4096, 16384)
 DURATION = 10.0
-COMP_PARAMS = ("comp_lambda_f", "comp_delta_f", "comp_lambda_eta", "comp_delta_eta")
 
 
-def _sharding(batch):
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
+def _devices(batch):
+    """Every local device when the batch splits evenly over them, else one (timings of a
+    padded batch would count the padding)."""
     devices = jax.local_devices()
-    n = len(devices) if batch % len(devices) == 0 else 1
-    mesh = Mesh(np.array(devices[:n]), ("batch",))
-    return NamedSharding(mesh, PartitionSpec("batch")), n
+    return tuple(devices if batch % len(devices) == 0 else devices[:1])
 
 
-def _inputs(batch, dtype, name="casc_pid"):
+def _inputs(batch, dtype, name="casc_pid", vehicle=None):
     """`batch` copies of one rollout's leaves (broadcast: stacking thousands of small arrays
     one by one costs seconds of Python per call)."""
-    veh = crazyflie(dtype=dtype)
+    veh = jax.tree.map(lambda x: jnp.asarray(x, dtype), vehicle or crazyflie())
     one = (veh, controller(name, veh, dtype=dtype), figure_eight(dtype=dtype))
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), one)
 
@@ -77,20 +76,20 @@ def _record(ctrl, batch, dtype, mode, steps, times, compile_s, peak, devices):
             "peak_mem_mb": peak, "devices": devices, "repeats": len(times)}
 
 
-def bench_forward(batch, dtype, config, repeats, warmup, progress=print):
+def bench_forward(batch, dtype, config, repeats, warmup, progress=print, vehicle=None):
     """One compiled program per (batch, dtype); every controller reuses it (same structure)."""
-    sharding, n_dev = _sharding(batch)
-    fn = jax.jit(jax.vmap(lambda v, c, t: rollout(v, c, t, config)), in_shardings=sharding,
-                 out_shardings=sharding)
-    args = jax.device_put(_inputs(batch, dtype), sharding)
+    devices = _devices(batch)
+    n_dev = len(devices)
+    fn, sharding = runner.rollout_program(config, False, devices)
+    args = jax.device_put(_inputs(batch, dtype, vehicle=vehicle), sharding)
     t0 = time.perf_counter()
     compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
     peak = _peak_mb(compiled)
-    steps = loop_structure(crazyflie(), config).n_steps
+    steps = loop_structure(vehicle or crazyflie(), config).n_steps
     out = []
     for k, name in enumerate(CONTROLLER_NAMES):
-        args = jax.device_put(_inputs(batch, dtype, name), sharding)
+        args = jax.device_put(_inputs(batch, dtype, name, vehicle), sharding)
         times = _time(compiled, args, repeats, warmup=warmup and k == 0)
         out.append(_record(name, batch, config.dtype, "forward", steps, times, compile_s, peak,
                            n_dev))
@@ -113,7 +112,7 @@ def _comp_loss(config):
     return loss
 
 
-def bench_gradient(batch, mode, config, repeats, progress=print):
+def bench_gradient(batch, mode, config, repeats, progress=print, vehicle=None):
     """d(mean RMSE)/d(Λ_f, Δ_f, Λ_η, Δ_η scales) for Comb. DC, forward or reverse mode."""
     import dataclasses
 
@@ -125,21 +124,17 @@ def bench_gradient(batch, mode, config, repeats, progress=print):
             return jax.vmap(lambda e: jax.jvp(lambda q: loss(q, v, c, t), (p,), (e,))[1])(basis)
     else:
         grad = jax.grad(loss)
-    from jax.sharding import NamedSharding, PartitionSpec
-
-    vehicles, ctrls, trajs = _inputs(batch, cfg.jnp_dtype, "comb_dc")
+    vehicles, ctrls, trajs = _inputs(batch, cfg.jnp_dtype, "comb_dc", vehicle)
     ctrl = jax.tree.map(lambda x: x[0], ctrls)
     params = jnp.ones(4, cfg.jnp_dtype)
-    sharding, n_dev = _sharding(batch)            # rollouts sharded, parameters replicated
-    replicated = NamedSharding(sharding.mesh, PartitionSpec())
-    fn = jax.jit(grad, in_shardings=(replicated, sharding, replicated, sharding),
-                 out_shardings=replicated)
-    args = (jax.device_put(params, replicated), jax.device_put(vehicles, sharding),
-            jax.device_put(ctrl, replicated), jax.device_put(trajs, sharding))
+    devices = _devices(batch)                     # rollouts sharded, parameters replicated
+    n_dev = len(devices)
+    fn = runner.sharded_jit(grad, (False, True, False, True), devices)
+    args = (params, vehicles, ctrl, trajs)
     t0 = time.perf_counter()
     compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    steps = loop_structure(crazyflie(), cfg).n_steps
+    steps = loop_structure(vehicle or crazyflie(), cfg).n_steps
     times = _time(compiled, args, repeats)
     rec = _record("comb_dc", batch, cfg.dtype, mode, steps, times, compile_s,
                   _peak_mb(compiled), n_dev)
@@ -148,35 +143,29 @@ def bench_gradient(batch, mode, config, repeats, progress=print):
     return rec
 
 
-def bench_compile_all(config):
+def bench_compile_all(config, vehicle=None):
     """Compile time of one forward program that flies all five controllers side by side."""
-    veh = crazyflie()
+    veh = vehicle or crazyflie()
     args = (stack([veh] * 5), stack([controller(c, veh) for c in CONTROLLER_NAMES]),
             stack([figure_eight()] * 5))
-    fn = jax.jit(jax.vmap(lambda v, c, t: rollout(v, c, t, config)))
+    fn, _ = runner.rollout_program(config, False, _devices(5))
     t0 = time.perf_counter()
     fn.lower(*args).compile()
     return time.perf_counter() - t0
 
 
-def bench_baselines(config, progress=print):
+def bench_baselines(config, progress=print, vehicle=None):
     """NumPy (vectorised over the batch) and a per-rollout Python loop, Casc. PID, float64."""
     import dataclasses
-    import sys
 
-    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    if not os.path.isdir(os.path.join(repo, "benchmarks")):
-        progress("  baselines skipped: benchmarks/ is not beside this dcjax (install with -e)")
-        return []
-    sys.path.insert(0, repo)
-    from benchmarks.numpy_baseline import initial_state, run_numpy_batch, run_python_loop
+    from dcjax.baseline_numpy import initial_state, run_numpy_batch, run_python_loop
 
     cfg = dataclasses.replace(config, duration=1.0, dtype="float64")
-    steps = loop_structure(crazyflie(), cfg).n_steps
+    steps = loop_structure(vehicle or crazyflie(), cfg).n_steps
     out = []
     for label, fn, batch in (("numpy_vectorised", run_numpy_batch, 256),
                              ("python_loop", run_python_loop, 2)):
-        args = _inputs(batch, jnp.float64)
+        args = _inputs(batch, jnp.float64, vehicle=vehicle)
         state = initial_state(*args, cfg)
         t0 = time.perf_counter()
         fn(*args, cfg, state=state)
@@ -212,9 +201,11 @@ def plot_rates(records, out_file):
     plt.close(fig)
 
 
-def run_bench(quick: bool = False, out_file: str = "results/bench.json", progress=print) -> dict:
+def run_bench(quick: bool = False, out_file: str = "results/bench.json", progress=print,
+              vehicle=None, vehicle_label: str = "crazyflie") -> dict:
     """The whole suite (quick: forward float32 at batch 4096 for every controller, compile time
-    and the baselines, in under a minute on 2 cores)."""
+    and the baselines, in under a minute on 2 cores), flown by `vehicle` (default the
+    Crazyflie preset)."""
     config = SimConfig(duration=DURATION)
     t_start = time.perf_counter()
     records = []
@@ -226,16 +217,18 @@ def run_bench(quick: bool = False, out_file: str = "results/bench.json", progres
         cfg = SimConfig(duration=DURATION, dtype=label)
         for b in batches:
             repeats = 1 if quick else (3 if b <= 1024 else 2)
-            records += bench_forward(b, dt, cfg, repeats, warmup=not quick, progress=progress)
+            records += bench_forward(b, dt, cfg, repeats, warmup=not quick, progress=progress,
+                                     vehicle=vehicle)
     if not quick:
         for mode, batch in (("grad_fwd", 256), ("grad_rev", 256), ("grad_rev", 1024)):
-            records.append(bench_gradient(batch, mode, config, repeats=1, progress=progress))
+            records.append(bench_gradient(batch, mode, config, repeats=1, progress=progress,
+                                          vehicle=vehicle))
     if quick:   # the batch-4096 program already flies all five (they differ only in leaves)
         compile_all = next(r["compile_s"] for r in records if r["mode"] == "forward")
     else:
-        compile_all = bench_compile_all(config)
+        compile_all = bench_compile_all(config, vehicle)
     progress(f"  compile, all five controllers in one forward program: {compile_all:.2f} s")
-    baselines = bench_baselines(config, progress)
+    baselines = bench_baselines(config, progress, vehicle)
     best = {d: max((r["rollout_steps_per_s"] for r in records if r["mode"] == "forward"
                     and r["controller"] == "casc_pid" and r["dtype"] == d), default=None)
             for d in ("float32", "float64")}
@@ -243,11 +236,8 @@ def run_bench(quick: bool = False, out_file: str = "results/bench.json", progres
                                                   if best[d] else None)
                 for b in baselines for d in best}
     result = {
-        "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                    "cpu_count": os.cpu_count(), "python": platform.python_version()},
-        "jax_version": jax.__version__,
-        "devices": [f"{d.platform}:{d.device_kind}" for d in jax.local_devices()],
-        "vehicle": "crazyflie", "trajectory": "figure8", "duration_s": DURATION, "dt_s": 1e-3,
+        "provenance": provenance({"quick": quick, "vehicle": vehicle_label}, "bench"),
+        "vehicle": vehicle_label, "trajectory": "figure8", "duration_s": DURATION, "dt_s": 1e-3,
         "quick": quick, "results": records, "compile_all_controllers_s": compile_all,
         "baselines": baselines, "speedup_over_baselines": speedups,
         "wall_s": time.perf_counter() - t_start,

@@ -1,4 +1,4 @@
-"""The `dcjax` command line: reproduce, sweep, tune, bench.
+"""The `dcjax` command line: reproduce, sweep, tune, margin, vehicle, bench.
 
 This module (with the test configuration) is the only place that changes global JAX config: it
 creates one CPU device per core (so sharded sweeps use every core) and turns on JAX's persistent
@@ -35,12 +35,32 @@ def _configure_jax(devices: int | None, cache: bool) -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-def _cmd_reproduce(args) -> int:
-    from dcjax.reproduce import reproduce
-    from dcjax.closed_loop import SimConfig
+def _vehicle_args(entries) -> dict:
+    """--vehicle NAME|FILE (repeatable) → {label: Vehicle}, read like a config's vehicles."""
+    from dcjax.vocabulary import parse_vehicles
 
-    scales = tuple(float(s) for s in args.delay_scales.split(","))
-    _, _, table = reproduce(args.out, SimConfig(duration=args.duration), scales)
+    return parse_vehicles("--vehicle", list(entries)) if entries else None
+
+
+def _number_list(flag: str, text: str) -> tuple[float, ...]:
+    from dcjax.errors import DcjaxError
+
+    try:
+        values = tuple(float(s) for s in text.split(","))
+    except ValueError:
+        raise DcjaxError(f"{flag} must be comma-separated numbers, got {text!r}") from None
+    if not values or any(not (v > 0) or v == float("inf") for v in values):
+        raise DcjaxError(f"{flag} values must be finite and > 0, got {text!r}")
+    return values
+
+
+def _cmd_reproduce(args) -> int:
+    from dcjax.clock import SimConfig
+    from dcjax.reproduce import reproduce
+
+    scales = _number_list("--delay-scales", args.delay_scales)
+    _, _, table = reproduce(args.out, SimConfig(duration=args.duration, delay_read=args.delay_read),
+                            scales, vehicles=_vehicle_args(args.vehicle))
     print()
     print(table)
     return 0
@@ -79,7 +99,46 @@ def _cmd_bench(args) -> int:
     jax.config.update("jax_enable_x64", True)   # float64 rows; float32 stays explicit
     jax.config.update("jax_enable_compilation_cache", False)   # compile times must be real
 
-    run_bench(quick=args.quick, out_file=args.out)
+    vehicles = _vehicle_args([args.vehicle]) if args.vehicle else None
+    label, vehicle = next(iter(vehicles.items())) if vehicles else ("crazyflie", None)
+    run_bench(quick=args.quick, out_file=args.out, vehicle=vehicle, vehicle_label=label)
+    return 0
+
+
+def _cmd_margin(args) -> int:
+    from dcjax.margin import run_margin_file
+
+    overrides = {}
+    if args.vehicle:
+        overrides["vehicles"] = list(args.vehicle)
+    if args.controllers:
+        overrides["controllers"] = args.controllers.split(",")
+    if args.paths:
+        overrides["trajectories"] = args.paths.split(",")
+    if args.margins:
+        overrides["margins"] = args.margins.split(",")
+    for key in ("budget_cm", "compensators", "duration", "delay_read"):
+        if getattr(args, key) is not None:
+            overrides[key] = getattr(args, key)
+    run_margin_file(args.config, overrides, out_dir=args.out, progress=not args.no_progress)
+    return 0
+
+
+def _cmd_vehicle(args) -> int:
+    from dcjax.vehicle_file import vehicle_toml
+    from dcjax.vocabulary import parse_vehicle
+
+    if args.action == "show":
+        _, vehicle = parse_vehicle("vehicle", args.vehicle)
+        sys.stdout.write(vehicle_toml(vehicle))
+        return 0
+    from dcjax.vehicle_file import load_vehicle
+
+    vehicle = load_vehicle(args.vehicle)
+    print(f"{args.vehicle}: ok ({vehicle.name}: mass {float(vehicle.mass):g} kg, "
+          f"λ_η {float(vehicle.motor_gain):g} 1/s, Δ_η {float(vehicle.mixer_delay) * 1e3:g} ms, "
+          f"Δ_f {float(vehicle.position_delay) * 1e3:g} ms, loops {vehicle.position_hz:g}/"
+          f"{vehicle.attitude_hz:g}/{vehicle.mixer_hz:g} Hz)")
     return 0
 
 
@@ -99,6 +158,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=10.0, help="rollout length, s")
     p.add_argument("--delay-scales", default="1,2,3,4,5,6",
                    help="comma-separated delay scales for claim 5")
+    p.add_argument("--vehicle", action="append", metavar="NAME|FILE",
+                   help="fly this preset or vehicle file (repeatable; default: both presets, "
+                        "whose comparison the chapter's claims need)")
+    p.add_argument("--delay-read", default="exact", choices=("exact", "interpolate"),
+                   help="fractional-delay semantics (docs/model.md §3)")
     p.set_defaults(func=_cmd_reproduce)
 
     p = sub.add_parser("sweep", help="run a parameter sweep from a TOML config")
@@ -116,10 +180,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_tune)
 
+    p = sub.add_parser("margin", help="delay margins: how much latency each controller tolerates",
+                       description="For each vehicle × controller × path: the largest Δ_f, the "
+                                   "largest Δ_η and the largest delay scale that keep RMSE within "
+                                   "the budget without divergence (0.5 ms / ×0.05 resolution).")
+    p.add_argument("config", nargs="?", default=None,
+                   help="optional margin config (TOML); the flags below override its keys")
+    p.add_argument("--vehicle", action="append", metavar="NAME|FILE",
+                   help="preset or vehicle file (repeatable; default: both presets)")
+    p.add_argument("--controllers", default=None, help="comma-separated (default: all five)")
+    p.add_argument("--paths", default=None, help="comma-separated (default: circle,figure8)")
+    p.add_argument("--margins", default=None,
+                   help="comma-separated of position_delay,mixer_delay,delay_scale (default all)")
+    p.add_argument("--budget-cm", type=float, default=None, help="RMSE budget, cm (default 5)")
+    p.add_argument("--compensators", default=None, choices=("known", "nominal"),
+                   help="known: estimates follow the plant (default); nominal: stay at Table 5.1")
+    p.add_argument("--duration", type=float, default=None, help="rollout length, s (default 10)")
+    p.add_argument("--delay-read", default=None, choices=("exact", "interpolate"),
+                   help="fractional-delay semantics (default exact)")
+    p.add_argument("--out", default=None, help="output folder (default: results/<name>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_margin)
+
     p = sub.add_parser("bench", help="measure rollout throughput")
     p.add_argument("--quick", action="store_true", help="a subset that finishes in under a minute")
     p.add_argument("--out", default="results/bench.json", help="JSON output file")
+    p.add_argument("--vehicle", default=None, metavar="NAME|FILE",
+                   help="preset or vehicle file to fly (default: crazyflie)")
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("vehicle", help="print or check a vehicle file",
+                       description="Vehicle files are TOML with make_vehicle's keywords (SI), "
+                                   "optionally base = \"crazyflie\" for the rest.")
+    vsub = p.add_subparsers(dest="action", required=True)
+    q = vsub.add_parser("show", help="print a complete vehicle file for a preset or file")
+    q.add_argument("vehicle", metavar="NAME|FILE")
+    q.set_defaults(func=_cmd_vehicle)
+    q = vsub.add_parser("check", help="validate a vehicle file")
+    q.add_argument("vehicle", metavar="FILE")
+    q.set_defaults(func=_cmd_vehicle)
     return parser
 
 

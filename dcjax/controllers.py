@@ -76,7 +76,7 @@ jax.tree_util.register_dataclass(
 
 @dataclasses.dataclass(frozen=True)
 class GainSet:
-    """One gain set per vehicle (SPEC §4), shared by every controller using the same law.
+    """One gain set per vehicle (docs/model.md §4), shared by every controller using the same law.
 
     Rate-loop gains are multiples of the inertia J (per axis), so they scale with the airframe.
     """
@@ -112,7 +112,7 @@ def lead_times(ctrl: Controller):
 
 
 def position_lag(ctrl: Controller, motor_gain, position_hz: float, include_hold_delay=True):
-    """Λ_f⁻¹ (xy, z), s: the lag the levels below the position loop leave uncompensated (SPEC §4).
+    """Λ_f⁻¹ (xy, z), s: the lag the levels below the position loop leave uncompensated (docs/model.md §4).
 
     T_pos/2 is the mean delay of the position loop's zero-order hold; 1/λ_η the motor lag unless
     (5.17) compensates it; 2/K_q the regulation attitude loop's lag (its error decays at K_q/2).
@@ -126,7 +126,7 @@ def position_lag(ctrl: Controller, motor_gain, position_hz: float, include_hold_
 
 def known_compensation(ctrl: Controller, vehicle: Vehicle, include_hold_delay=True) -> Controller:
     """The compensator estimates set from the plant's delays (Λ_η, Δ_η, Δ_f equal the plant's;
-    Λ_f from `position_lag`): the nominal choice of SPEC §4, and what a sweep uses when the
+    Λ_f from `position_lag`): the nominal choice of docs/model.md §4, and what a sweep uses when the
     compensators "know the delays"."""
     lag = position_lag(ctrl, vehicle.motor_gain, vehicle.position_hz, include_hold_delay)
     dtype = ctrl.kp.dtype
@@ -141,7 +141,7 @@ def make_controller(vehicle: Vehicle, *, position_integral: bool, use_flatness: 
                     mixer_dc: bool, gains: GainSet | None = None, include_hold_delay: bool = True,
                     force_rate_tau: float = 0.0, torque_rate_tau: float | None = None,
                     dtype=jnp.float32) -> Controller:
-    """Build one controller for `vehicle` with nominal compensator estimates (SPEC §4)."""
+    """Build one controller for `vehicle` with nominal compensator estimates (docs/model.md §4)."""
     g = gains or default_gains(vehicle)
     for name in ("kp", "kv", "ki", "kq", "k_omega_per_j"):
         check_positive(f"gains.{name}", getattr(g, name))

@@ -29,7 +29,7 @@ jax.tree_util.register_dataclass(MixerState, data_fields=["prev_torque", "torque
 
 def wrench_rate(ctrl: Controller, cmd: AttitudeCommand, body_z, torque, state: MixerState,
                 dt_mix):
-    """ẇ_d built from each part at the rate it really changes (SPEC §4).
+    """ẇ_d built from each part at the rate it really changes (docs/model.md §4).
 
     Ṫ_d = ḟ̄·ẑ from the position loop's ḟ̄; τ̇ is the backward difference at the mixer rate,
     low-passed with ctrl.torque_rate_tau (default T_pos/2), because τ_d carries feed-forward

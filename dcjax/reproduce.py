@@ -1,23 +1,25 @@
 """`dcjax reproduce`: the chapter's experiment (5 controllers × 2 vehicles × 2 paths), the Table 5.3
-analogue, the Fig. 5.3/5.4 analogues and a verdict on each of the claims in SPEC §7."""
+analogue, the Fig. 5.3/5.4 analogues and a verdict on each of the claims in docs/model.md §7."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from dcjax.controllers import CONTROLLER_LABELS, CONTROLLER_NAMES, controller
 from dcjax.files import atomic_write
-from dcjax.closed_loop import (SimConfig, capacities_for, check_delays, rollout, rollout_trace,
-                            stack)
+from dcjax import runner
+from dcjax.clock import SimConfig, capacities_for
+from dcjax.closed_loop import stack
 from dcjax.trajectory import circle, figure_eight
 from dcjax.vehicle import PRESETS, max_rotor_thrust, scale_delays
+from dcjax.vocabulary import provenance
 
 VEHICLE_NAMES = ("intel_aero", "crazyflie")
 VEHICLE_LABELS = {"intel_aero": "Intel Aero", "crazyflie": "Crazyflie 2.0"}
@@ -25,36 +27,30 @@ TRAJECTORY_NAMES = ("circle", "figure8")
 TRAJECTORIES = {"circle": circle, "figure8": figure_eight}
 DC_METHODS = ("pos_dc", "mixer_dc", "comb_dc")
 DEFAULT_DELAY_SCALES = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
-DIVERGED_RMSE_M = 1.0   # SPEC §7.5
 
 
-@jax.jit
 def _saturated_fraction(u, eta_max):
+    """Fraction of rotor commands at a limit, per rollout (u: (batch, steps, 4), NumPy)."""
     at_limit = (u >= eta_max * (1 - 1e-4)) | (u <= 1e-6 * eta_max)
-    return jnp.mean(at_limit, axis=(-2, -1))
+    return np.mean(at_limit, axis=(-2, -1))
 
 
-def _traced_batch(config):
-    return jax.jit(jax.vmap(lambda v, c, t: rollout_trace(v, c, t, config)))
+def label_of(vname: str) -> str:
+    return VEHICLE_LABELS.get(vname, vname)
 
 
-def _metrics_batch(config):
-    return jax.jit(jax.vmap(lambda v, c, t: rollout(v, c, t, config)))
-
-
-def run_nominal(config: SimConfig, progress=print):
-    """All 20 nominal rollouts with traces. Returns (records, traces[(vehicle, path, ctrl)])."""
+def run_nominal(config: SimConfig, progress=print, vehicles=None):
+    """All nominal rollouts with traces. Returns (records, traces[(vehicle, path, ctrl)])."""
+    vehicles = vehicles or {v: PRESETS[v]() for v in VEHICLE_NAMES}
     records, traces = [], {}
-    for vname in VEHICLE_NAMES:
-        veh = PRESETS[vname]()
+    for vname, veh in vehicles.items():
         pairs = [(p, c) for p in TRAJECTORY_NAMES for c in CONTROLLER_NAMES]
-        vehicles = stack([veh] * len(pairs))
-        check_delays(vehicles, config)
         t0 = time.perf_counter()
-        metrics, trace = _traced_batch(config)(
-            vehicles, stack([controller(c, veh) for _, c in pairs]),
-            stack([TRAJECTORIES[p]() for p, _ in pairs]))
-        sat = np.asarray(_saturated_fraction(trace.u, max_rotor_thrust(veh)))
+        vcfg = capacities_for(veh, config, float(veh.position_delay), float(veh.mixer_delay))
+        metrics, trace = runner.run_batch(
+            stack([veh] * len(pairs)), stack([controller(c, veh) for _, c in pairs]),
+            stack([TRAJECTORIES[p]() for p, _ in pairs]), vcfg, trace=True)
+        sat = _saturated_fraction(trace.u, float(max_rotor_thrust(veh)))
         progress(f"  {vname}: {len(pairs)} rollouts in {time.perf_counter() - t0:.1f} s "
                  "(including compilation)")
         for k, (p, c) in enumerate(pairs):
@@ -62,33 +58,31 @@ def run_nominal(config: SimConfig, progress=print):
                             "rmse_m": float(metrics.rmse[k]), "max_err_m": float(metrics.max_err[k]),
                             "diverged": bool(metrics.diverged[k]),
                             "saturated_fraction": float(sat[k])})
-            traces[(vname, p, c)] = jax.tree.map(lambda x: np.asarray(x[k]), trace)
+            traces[(vname, p, c)] = jax.tree.map(lambda x: x[k], trace)
     return records, traces
 
 
-def run_delay_scales(config: SimConfig, scales=DEFAULT_DELAY_SCALES, progress=print):
+def run_delay_scales(config: SimConfig, scales=DEFAULT_DELAY_SCALES, progress=print,
+                     vehicles=None):
     """Claim 5: scale every delay-like quantity; the compensators know the scaled values."""
+    vehicles = vehicles or {v: PRESETS[v]() for v in VEHICLE_NAMES}
     out = []
-    for vname in VEHICLE_NAMES:
-        base = PRESETS[vname]()
+    for vname, base in vehicles.items():
         top = scale_delays(base, max(scales))
-        config = capacities_for(base, config, float(top.position_delay), float(top.mixer_delay))
+        # buffers sized for this vehicle alone (its own rates and delays)
+        vcfg = capacities_for(base, config, float(top.position_delay), float(top.mixer_delay))
         combos = [(s, p, c) for s in scales for p in TRAJECTORY_NAMES for c in CONTROLLER_NAMES]
         plants = [scale_delays(base, s) for s, _, _ in combos]
         t0 = time.perf_counter()
-        vehicles = stack(plants)
-        check_delays(vehicles, config)
-        m = _metrics_batch(config)(vehicles, stack([controller(c, v) for v, (_, _, c) in
-                                                    zip(plants, combos)]),
-                                   stack([TRAJECTORIES[p]() for _, p, _ in combos]))
+        m = runner.run_batch(stack(plants), stack([controller(c, v) for v, (_, _, c) in
+                                                   zip(plants, combos)]),
+                             stack([TRAJECTORIES[p]() for _, p, _ in combos]), vcfg)
         progress(f"  {vname}: {len(combos)} delay-scaled rollouts in "
                  f"{time.perf_counter() - t0:.1f} s")
         for k, (s, p, c) in enumerate(combos):
-            rmse = float(m.rmse[k])
             out.append({"vehicle": vname, "trajectory": p, "controller": c, "delay_scale": s,
-                        "rmse_m": rmse, "max_err_m": float(m.max_err[k]),
-                        "diverged": bool(m.diverged[k]) or not math.isfinite(rmse)
-                        or rmse > DIVERGED_RMSE_M})
+                        "rmse_m": float(m.rmse[k]), "max_err_m": float(m.max_err[k]),
+                        "diverged": bool(m.diverged[k])})
     return out
 
 
@@ -110,7 +104,7 @@ def _verdict(values):
 
 
 def evaluate_claims(records, scaled):
-    """Each claim of SPEC §7: {"claim", "verdict", "holds", "detail"} in our numbers."""
+    """Each claim of docs/model.md §7: {"claim", "verdict", "holds", "detail"} in our numbers."""
     claims = []
     get = lambda v, p, c: _rmse(records, v, p, c)  # noqa: E731
 
@@ -222,12 +216,12 @@ EXPLANATIONS = """\
 - **Mixer DC on the Intel Aero circle is worse than Diff. Flat.** The mixer lead
   (Λ_η⁻¹ + Δ_η = 22 ms) multiplies ẇ_d, and τ_d is a staircase: the feed-forward and the
   attitude error change in steps at the 50 Hz position rate. Its backward difference, even
-  low-passed at T_pos/2 = 10 ms (SPEC default), drives rotor commands into their limits —
+  low-passed at T_pos/2 = 10 ms (default, docs/model.md §4), drives rotor commands into their limits —
   `saturated_fraction` in results.json is about 11% of rotor commands for Mixer DC on the Aero
   circle against 0.1% for Diff. Flat. — and the lost thrust shows up as altitude error on a path
   whose thrust is constant. The Crazyflie's 100 Hz position loop halves the step period and its
   rotors saturate 0.4% of the time. A longer low-pass (e.g. `torque_rate_tau=0.02`) reduces the
-  penalty; we keep the SPEC default and report the effect instead of tuning it away.
+  penalty; we keep the documented default and report the effect instead of tuning it away.
 - **Comb. DC's circle margin is larger than "about 10%" on the Crazyflie.** With the position
   loop's hold delay T_pos/2 and Δ_f compensated, the remaining xy error of Comb. DC is mostly the
   tangential lag that both the flatness feed-forward and the leads leave; the other flatness
@@ -240,29 +234,37 @@ EXPLANATIONS = """\
   ×2, Diff. Flat. beats Comb. DC: the rotor saturation described above grows with the lead.
 - **Reversed pairs in claim 4.** With the regulation attitude loop (Casc. PID, Pos. DC) the
   Crazyflie's slower motors (λ_η = 20 1/s against 50) cost more than its faster position loop
-  gains, as SPEC §7.4 anticipates; Diff. Flat. on the figure-∞ reverses for the same reason.
+  gains, as docs/model.md §7 anticipates; Diff. Flat. on the figure-∞ reverses for the same reason.
 - Every rollout starts exactly on the reference with delay lines filled from the reference's
   past, so there is no start-up transient in any number.
 """
 
 
+def _vehicles_in(records):
+    return list(dict.fromkeys(r["vehicle"] for r in records))
+
+
 def write_table(records, claims, path, scaled=None):
+    names = _vehicles_in(records)
     lines = ["# Table 5.3 analogue: position tracking RMSE (cm), max error in parentheses", "",
-             "| Controller | " + " | ".join(f"{VEHICLE_LABELS[v]} {p}" for v in VEHICLE_NAMES
+             "| Controller | " + " | ".join(f"{label_of(v)} {p}" for v in names
                                             for p in TRAJECTORY_NAMES) + " |",
-             "|---|" + "---|" * (len(VEHICLE_NAMES) * len(TRAJECTORY_NAMES))]
+             "|---|" + "---|" * (len(names) * len(TRAJECTORY_NAMES))]
     by_key = {(r["vehicle"], r["trajectory"], r["controller"]): r for r in records}
     for c in CONTROLLER_NAMES:
         cells = []
-        for v in VEHICLE_NAMES:
+        for v in names:
             for p in TRAJECTORY_NAMES:
                 r = by_key[(v, p, c)]
                 flag = " **diverged**" if r["diverged"] else ""
                 cells.append(f"{r['rmse_m'] * 100:.2f} ({r['max_err_m'] * 100:.2f}){flag}")
         lines.append(f"| {CONTROLLER_LABELS[c]} | " + " | ".join(cells) + " |")
-    lines += ["", "Paths (SPEC §5): circle r = 1.0 m, period 2.6 s; figure-∞ A = 1.0 m, "
+    lines += ["", "Paths (docs/model.md §5): circle r = 1.0 m, period 2.6 s; figure-∞ A = 1.0 m, "
               "B = 0.35 m, period 4.2 s; 10 s at 1 kHz physics; nominal delays (Table 5.1).", "",
               "## The chapter's claims in our numbers", ""]
+    if not claims:
+        lines.append("- Not evaluated: the claims compare the two presets (intel_aero and "
+                     "crazyflie); this run flew " + ", ".join(names) + ".")
     for c in claims:
         lines.append(f"- **{c['claim']}** — {c['verdict'].upper()}. {c['detail']}.")
     if scaled:
@@ -273,12 +275,12 @@ def write_table(records, claims, path, scaled=None):
         lines.append("|---|---|---|" + "---|" * len(scales))
         idx = {(r["vehicle"], r["trajectory"], r["controller"], r["delay_scale"]): r
                for r in scaled}
-        for v in VEHICLE_NAMES:
+        for v in _vehicles_in(scaled):
             for p in TRAJECTORY_NAMES:
                 for c in CONTROLLER_NAMES:
                     cells = [("div." if idx[(v, p, c, s)]["diverged"] else
                               f"{idx[(v, p, c, s)]['rmse_m'] * 100:.1f}") for s in scales]
-                    lines.append(f"| {VEHICLE_LABELS[v]} | {p} | {CONTROLLER_LABELS[c]} | "
+                    lines.append(f"| {label_of(v)} | {p} | {CONTROLLER_LABELS[c]} | "
                                  + " | ".join(cells) + " |")
     lines += ["", EXPLANATIONS]
     atomic_write(path, "\n".join(lines) + "\n")
@@ -294,10 +296,12 @@ def plot_paths(traces, path_name, out_file):
 
     axes_idx = (0, 1) if path_name == "circle" else (0, 2)
     labels = ("x [m]", "y [m]") if path_name == "circle" else ("x [m]", "z [m]")
-    fig, axes = plt.subplots(2, 2, figsize=(12, 9), gridspec_kw={"width_ratios": [1, 1.4]})
+    names = list(dict.fromkeys(v for v, _, _ in traces))
+    fig, axes = plt.subplots(len(names), 2, figsize=(12, 4.5 * len(names)), squeeze=False,
+                             gridspec_kw={"width_ratios": [1, 1.4]})
     colors = dict(zip(CONTROLLER_NAMES, ("tab:red", "tab:orange", "tab:blue", "tab:purple",
                                          "tab:green")))
-    for row, vname in enumerate(VEHICLE_NAMES):
+    for row, vname in enumerate(names):
         ax_path, ax_err = axes[row]
         ref = traces[(vname, path_name, CONTROLLER_NAMES[0])]
         ax_path.plot(ref.pos_d[:, axes_idx[0]], ref.pos_d[:, axes_idx[1]], "k--", lw=2,
@@ -308,10 +312,10 @@ def plot_paths(traces, path_name, out_file):
             ax_path.plot(tr.pos[::5, axes_idx[0]], tr.pos[::5, axes_idx[1]], color=colors[c],
                          lw=1, label=CONTROLLER_LABELS[c])
             ax_err.plot(tr.t[::5], err[::5], color=colors[c], lw=1, label=CONTROLLER_LABELS[c])
-        ax_path.set(title=f"{VEHICLE_LABELS[vname]}: {path_name}", xlabel=labels[0],
+        ax_path.set(title=f"{label_of(vname)}: {path_name}", xlabel=labels[0],
                     ylabel=labels[1])
         ax_path.set_aspect("equal", adjustable="datalim")
-        ax_err.set(title=f"{VEHICLE_LABELS[vname]}: tracking error", xlabel="t [s]",
+        ax_err.set(title=f"{label_of(vname)}: tracking error", xlabel="t [s]",
                    ylabel="|p - p_d| [cm]", yscale="log", ylim=(1e-3, None))
         ax_err.grid(True, which="both", alpha=0.3)
         ax_path.legend(fontsize=8)
@@ -322,18 +326,27 @@ def plot_paths(traces, path_name, out_file):
 
 
 def reproduce(out_dir="results/reproduce", config: SimConfig = SimConfig(),
-              delay_scales=DEFAULT_DELAY_SCALES, progress=print):
-    """Run the whole experiment and write results.json, table.md and the two figures."""
+              delay_scales=DEFAULT_DELAY_SCALES, progress=print, vehicles=None):
+    """Run the whole experiment and write results.json, table.md and the two figures.
+
+    `vehicles` ({label: Vehicle}, default the two presets) flies other airframes through the
+    same experiment; the chapter's claims are judged only for the two presets.
+    """
     os.makedirs(out_dir, exist_ok=True)
     t0 = time.perf_counter()
-    progress("nominal experiment (5 controllers × 2 vehicles × 2 paths):")
-    records, traces = run_nominal(config, progress)
+    vehicles = vehicles or {v: PRESETS[v]() for v in VEHICLE_NAMES}
+    progress(f"nominal experiment (5 controllers × {len(vehicles)} vehicles × 2 paths):")
+    records, traces = run_nominal(config, progress, vehicles)
     progress(f"delay-scale study (×{', ×'.join(f'{s:g}' for s in delay_scales)}):")
-    scaled = run_delay_scales(config, delay_scales, progress)
-    claims = evaluate_claims(records, scaled)
+    scaled = run_delay_scales(config, delay_scales, progress, vehicles)
+    presets = list(vehicles) == list(VEHICLE_NAMES) and all(
+        vehicles[v].name == v for v in VEHICLE_NAMES)
+    claims = evaluate_claims(records, scaled) if presets else []
+    run = {"provenance": provenance({"vehicles": list(vehicles), "delay_scales": list(delay_scales),
+                                     "sim_config": dataclasses.asdict(config)}, "reproduce")}
     for name, data in (("results.json", records), ("delay_scale.json", scaled),
                        ("claims.json", claims)):
-        atomic_write(os.path.join(out_dir, name), json.dumps(data, indent=1))
+        atomic_write(os.path.join(out_dir, name), json.dumps({**run, "records": data}, indent=1))
     table = write_table(records, claims, os.path.join(out_dir, "table.md"), scaled)
     for p, name in (("circle", "fig_circle.png"), ("figure8", "fig_figure8.png")):
         plot_paths(traces, p, os.path.join(out_dir, name))

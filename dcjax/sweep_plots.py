@@ -22,7 +22,7 @@ def _plt():
 
 
 def _panels(spec):
-    return [(v, t) for v in spec.vehicles for t in spec.trajectories]
+    return [(v, t.label) for v in spec.vehicles for t in spec.trajectories]
 
 
 def _panel_figure(plt, spec):

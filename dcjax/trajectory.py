@@ -1,4 +1,4 @@
-"""Reference trajectories with analytic derivatives to snap (SPEC §5).
+"""Reference trajectories with analytic derivatives to snap (docs/model.md §5).
 
 Every trajectory is a sum of one sinusoid per axis, p_d(t) = c + A sin(ω t + φ), plus a yaw
 sinusoid. Hover, the horizontal circle and the figure-∞ are all this one pytree structure, so a
@@ -111,13 +111,13 @@ def figure_eight_leaves(width, height, period, altitude) -> dict:
                 yaw=np.stack([zero, zero, zero, zero], -1))
 
 
-# The SPEC §5 paths, flown by both vehicles.
+# The docs/model.md §5 paths, flown by both vehicles.
 SPEC_PATHS = {"circle": dict(radius=1.0, period=2.6, altitude=1.0),
               "figure8": dict(width=1.0, height=0.35, period=4.2, altitude=1.0)}
 
 
 def family_leaves(family: str, size_scale=1.0, speed_scale=1.0, **overrides) -> dict:
-    """Leaves of a SPEC path family ("circle" or "figure8"), overrides (radius, width, height,
+    """Leaves of a standard path family ("circle" or "figure8"), overrides (radius, width, height,
     period, altitude) applied, amplitudes × size_scale, period / speed_scale (NumPy, broadcast
     over any batch shape of the inputs)."""
     kw = {**SPEC_PATHS[family], **overrides}

@@ -29,12 +29,16 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from dcjax.closed_loop import SimConfig, capacities_for, check_delays, rollout, stack
+from dcjax import runner
+from dcjax.clock import SimConfig, capacities_for_all, check_delays
+from dcjax.closed_loop import rollout, stack
 from dcjax.controllers import Controller, controller, known_compensation, lead_times
 from dcjax.errors import DcjaxError, check_choice, check_keys, check_number
 from dcjax.files import atomic_write, config_name, read_toml
-from dcjax.trajectory import circle, family_leaves, figure_eight, make_trajectory
-from dcjax.vehicle import PRESETS, scale_delays
+from dcjax.trajectory import make_trajectory
+from dcjax.vehicle import Vehicle, scale_delays
+from dcjax.vocabulary import (SIM_KEYS, parse_int, parse_range, parse_sim_config,
+                              parse_trajectory_set, parse_vehicle, provenance)
 
 LEAD_PARAMS = ("lead_f_xy", "lead_f_z", "lead_eta")
 GAIN_PARAMS = ("kp_scale", "kv_scale", "kq_scale", "k_omega_scale")
@@ -43,14 +47,16 @@ TUNABLE = {"pos_dc": ("lead_f_xy", "lead_f_z"), "mixer_dc": ("lead_eta",),
 DEFAULT_BOUNDS = {"lead_f_xy": (0.002, 0.5), "lead_f_z": (0.002, 0.5), "lead_eta": (0.002, 0.5),
                   "kp_scale": (0.5, 2.0), "kv_scale": (0.5, 2.0), "kq_scale": (0.5, 2.0),
                   "k_omega_scale": (0.5, 2.0)}
-TOP_KEYS = {"name", "description", "vehicle", "controller", "duration", "plant", "train", "test",
-            "free", "bounds", "optimizer", "gradient", "seed", "dtype"}
+TOP_KEYS = {"name", "description", "vehicle", "controller", "plant", "train", "test", "free",
+            "bounds", "optimizer", "gradient", "seed"} | set(SIM_KEYS)
+PLANT_KEYS = ("position_delay", "mixer_delay", "motor_gain")
 
 
 @dataclasses.dataclass(frozen=True)
 class TuneSpec:
     name: str
-    vehicle: str
+    vehicle: str          # label: a preset name or a vehicle file, as written
+    base: Vehicle         # the vehicle the controller is built for (nominal compensation)
     controller: str
     plants: list          # true plants (Vehicle), one or several (robust tune)
     train: list           # Trajectory list
@@ -63,59 +69,13 @@ class TuneSpec:
     raw: dict
 
 
-def _product_trajectories(where, table):
-    """families × size_scale × speed_scale around the SPEC paths (the sweep's definition)."""
-    families = table.get("families")
-    if not isinstance(families, list) or not families:
-        raise DcjaxError(f"{where}.families must be a non-empty list")
-    sizes = [check_number(f"{where}.size_scale", v, True) for v in table.get("size_scale", [1.0])]
-    speeds = [check_number(f"{where}.speed_scale", v, True) for v in table.get("speed_scale", [1.0])]
-    out = []
-    for fam in families:
-        check_choice(f"{where}.families entry", fam, ("circle", "figure8"))
-        out += [make_trajectory(**family_leaves(fam, size, speed))
-                for size in sizes for speed in speeds]
-    return out
-
-
-def _trajectory_set(where, table):
-    """Either an explicit `trajectories` list or a product of families × sizes × speeds."""
-    check_keys(f"[{where}]", table, {"trajectories", "families", "size_scale", "speed_scale"})
-    if "trajectories" in table:
-        if set(table) != {"trajectories"}:
-            raise DcjaxError(f"[{where}]: give either 'trajectories' or 'families' (with "
-                             "size_scale, speed_scale), not both")
-        return _trajectories(where, table["trajectories"])
-    return _product_trajectories(where, table)
-
-
-def _trajectories(where, items):
-    if not isinstance(items, list) or not items:
-        raise DcjaxError(f"{where}.trajectories must be a non-empty list of tables")
-    out = []
-    for k, item in enumerate(items):
-        if not isinstance(item, dict):
-            raise DcjaxError(f"{where}.trajectories[{k}] must be a table, got {item!r}")
-        family = check_choice(f"{where}.trajectories[{k}].family", item.get("family"),
-                              ("circle", "figure8"))
-        allowed = {"family", "radius", "period", "altitude"} if family == "circle" else {
-            "family", "width", "height", "period", "altitude"}
-        check_keys(f"{where}.trajectories[{k}]", item, allowed)
-        kw = {key: check_number(f"{where}.trajectories[{k}].{key}", v) for key, v in item.items()
-              if key != "family"}
-        out.append(circle(**kw) if family == "circle" else figure_eight(**kw))
-    return out
-
-
-def parse_tune(raw: dict, name: str = "tune") -> TuneSpec:
-    """Validate a tune config (a dict as read from TOML). Raises DcjaxError."""
-    check_keys("the tune config", raw, TOP_KEYS)
-    vname = check_choice("vehicle", raw.get("vehicle", "crazyflie"), PRESETS)
-    cname = check_choice("controller", raw.get("controller", "comb_dc"), tuple(TUNABLE))
-    base = PRESETS[vname]()
-    plant_cfg = dict(raw.get("plant", {}))
-    check_keys("[plant]", plant_cfg, {"delay_scale", "position_delay", "mixer_delay",
-                                      "motor_gain", "random"})
+def _plants(raw_plant, base: Vehicle, seed: int) -> list:
+    """The true plant(s): [plant] fixed values (delay_scale scales every delay-like value),
+    or, with [plant.random], `samples` draws around them (a robust tune)."""
+    if not isinstance(raw_plant, dict):
+        raise DcjaxError(f"[plant] must be a table, got {raw_plant!r}")
+    plant_cfg = dict(raw_plant)
+    check_keys("[plant]", plant_cfg, {"delay_scale", "random", *PLANT_KEYS})
     randoms = plant_cfg.pop("random", None)
     fixed = {k: check_number(f"plant.{k}", v, positive=(k in ("delay_scale", "motor_gain")))
              for k, v in plant_cfg.items()}
@@ -123,42 +83,49 @@ def parse_tune(raw: dict, name: str = "tune") -> TuneSpec:
         if fixed.get(k, 0.0) < 0:
             raise DcjaxError(f"plant.{k} must be >= 0 s, got {fixed[k]}")
     scale = fixed.pop("delay_scale", 1.0)
-    true = scale_delays(dataclasses.replace(base, **{k: jnp.asarray(v, jnp.float32)
+    dtype = base.mass.dtype
+    true = scale_delays(dataclasses.replace(base, **{k: jnp.asarray(v, dtype)
                                                      for k, v in fixed.items()}), scale)
-    plants = [true]
-    if randoms is not None:
-        check_keys("[plant.random]", randoms, {"samples", "position_delay", "mixer_delay",
-                                               "motor_gain", "seed"})
-        n = randoms.get("samples")
-        if not isinstance(n, int) or isinstance(n, bool) or n < 1:
-            raise DcjaxError(f"plant.random.samples must be an integer >= 1, got {n!r}")
-        rng = np.random.default_rng(randoms.get("seed", 0))
-        draws = {}
-        for key in ("position_delay", "mixer_delay", "motor_gain"):
-            if key in randoms:
-                lo, hi = randoms[key]
-                lo, hi = check_number(f"plant.random.{key}[0]", lo), check_number(
-                    f"plant.random.{key}[1]", hi)
-                if not 0 <= lo <= hi:
-                    raise DcjaxError(f"plant.random.{key} must be [low, high] with 0 <= low <= "
-                                     f"high, got {randoms[key]!r}")
-                draws[key] = rng.uniform(lo, hi, n)
-        plants = [dataclasses.replace(true, **{k: jnp.asarray(v[i], jnp.float32)
-                                               for k, v in draws.items()}) for i in range(n)]
-    free = tuple(raw.get("free", TUNABLE[cname]))
-    for p in free:
-        check_choice("free entry", p, TUNABLE[cname] + GAIN_PARAMS)
-    if not free:
-        raise DcjaxError("free must name at least one parameter")
+    if randoms is None:
+        return [true]
+    if not isinstance(randoms, dict):
+        raise DcjaxError(f"[plant.random] must be a table, got {randoms!r}")
+    if "seed" in randoms:
+        raise DcjaxError("plant.random.seed is the old spelling: set the top-level seed")
+    check_keys("[plant.random]", randoms, {"samples", *PLANT_KEYS})
+    n = parse_int("plant.random.samples", randoms.get("samples"), minimum=1)
+    rng = np.random.default_rng(seed)
+    draws = {key: parse_range(f"plant.random.{key}", randoms[key], minimum=0.0,
+                              positive=key == "motor_gain",
+                              unit="1/s" if key == "motor_gain" else "s").sample(n, rng)
+             for key in PLANT_KEYS if key in randoms}
+    if not draws:
+        raise DcjaxError(f"[plant.random] draws nothing: give a range for one of {list(PLANT_KEYS)}")
+    return [dataclasses.replace(true, **{k: jnp.asarray(v[i], dtype) for k, v in draws.items()})
+            for i in range(n)]
+
+
+def parse_tune(raw: dict, name: str = "tune", config_dir: str = ".") -> TuneSpec:
+    """Validate a tune config (a dict as read from TOML). Raises DcjaxError."""
+    check_keys("the tune config", raw, TOP_KEYS)
+    vname, base = parse_vehicle("vehicle", raw.get("vehicle", "crazyflie"), config_dir)
+    cname = check_choice("controller", raw.get("controller", "comb_dc"), tuple(TUNABLE))
+    seed = parse_int("seed", raw.get("seed", 0))
+    plants = _plants(raw.get("plant", {}), base, seed)
+    free = raw.get("free", list(TUNABLE[cname]))
+    if not isinstance(free, list) or not free:
+        raise DcjaxError(f"free must be a non-empty list of parameters, got {free!r}")
+    free = tuple(check_choice("free entry", p, TUNABLE[cname] + GAIN_PARAMS) for p in free)
     bounds = {p: DEFAULT_BOUNDS[p] for p in free}
-    for p, b in raw.get("bounds", {}).items():
+    raw_bounds = raw.get("bounds", {})
+    if not isinstance(raw_bounds, dict):
+        raise DcjaxError(f"[bounds] must be a table, got {raw_bounds!r}")
+    for p, b in raw_bounds.items():
         check_choice("bounds key", p, free)
-        if not (isinstance(b, list) and len(b) == 2):
-            raise DcjaxError(f"bounds.{p} must be [low, high], got {b!r}")
-        lo, hi = check_number(f"bounds.{p}[0]", b[0], True), check_number(f"bounds.{p}[1]", b[1], True)
-        if not lo < hi:
-            raise DcjaxError(f"bounds.{p}: low ({lo:g}) must be < high ({hi:g})")
-        bounds[p] = (lo, hi)
+        r = parse_range(f"bounds.{p}", b, positive=True)
+        if not r.low < r.high:
+            raise DcjaxError(f"bounds.{p}: low ({r.low:g}) must be < high ({r.high:g})")
+        bounds[p] = (r.low, r.high)
     opt = {"name": "adam", "learning_rate": 0.1, "iterations": 60, "schedule": "cosine",
            "clip_norm": 1.0}
     opt_raw = raw.get("optimizer", {})
@@ -168,26 +135,23 @@ def parse_tune(raw: dict, name: str = "tune") -> TuneSpec:
     check_choice("optimizer.schedule", opt["schedule"], ("constant", "cosine"))
     check_number("optimizer.learning_rate", opt["learning_rate"], positive=True)
     check_number("optimizer.clip_norm", opt["clip_norm"], positive=True)
-    if not isinstance(opt["iterations"], int) or opt["iterations"] < 1:
-        raise DcjaxError(f"optimizer.iterations must be an integer >= 1, got "
-                         f"{opt['iterations']!r}")
+    parse_int("optimizer.iterations", opt["iterations"], minimum=1)
     gradient = check_choice("gradient", raw.get("gradient", "forward"), ("forward", "reverse"))
-    train = _trajectory_set("train", raw.get("train", {}))
-    test = _trajectory_set("test", raw.get("test", {}))
-    duration = check_number("duration", raw.get("duration", 10.0), positive=True)
-    config = SimConfig(duration=duration, dtype=raw.get("dtype", "float32"),
-                       checkpoint=gradient == "reverse")
-    worst_f = max(float(p.position_delay) for p in plants)
-    worst_eta = max(float(p.mixer_delay) for p in plants)
-    config = capacities_for(base, config, worst_f, worst_eta)
-    return TuneSpec(name=str(raw.get("name", name)), vehicle=vname, controller=cname,
+    train = [make_trajectory(**leaves) for leaves in
+             parse_trajectory_set("train", raw.get("train", {}))]
+    test = [make_trajectory(**leaves) for leaves in
+            parse_trajectory_set("test", raw.get("test", {}))]
+    config = parse_sim_config(raw, checkpoint=gradient == "reverse")
+    config = capacities_for_all(plants, config)
+    return TuneSpec(name=str(raw.get("name", name)), vehicle=vname, base=base, controller=cname,
                     plants=plants, train=train, test=test, free=free,
                     bounds=bounds, optimizer=opt, gradient=gradient, config=config, raw=raw)
 
 
 def load_tune(path: str) -> TuneSpec:
     """Read and validate a tune TOML file."""
-    return parse_tune(read_toml(path, "tune"), name=config_name(path))
+    return parse_tune(read_toml(path, "tune"), name=config_name(path),
+                      config_dir=os.path.dirname(os.path.abspath(path)))
 
 
 def decode(theta, spec: TuneSpec) -> dict:
@@ -238,23 +202,37 @@ def initial_values(spec: TuneSpec, ctrl: Controller) -> dict:
     return {p: start.get(p, 1.0) for p in spec.free}
 
 
-def _batch(spec: TuneSpec, trajs):
-    """All (plant, trajectory) pairs of a set, stacked."""
+def _batch(spec: TuneSpec, trajs, n_devices: int):
+    """All (plant, trajectory) pairs of a set, stacked and padded to a multiple of the device
+    count, with the weights of the mean (1/n on real rows, 0 on padding)."""
     pairs = [(p, t) for p in spec.plants for t in trajs]
-    return stack([p for p, _ in pairs]), stack([t for _, t in pairs]), len(pairs)
+    n = len(pairs)
+    size = runner.padded_size(n, n_devices)
+    vehicles, trajectories = runner.pad_rows((stack([p for p, _ in pairs]),
+                                              stack([t for _, t in pairs])), size)
+    weights = np.where(np.arange(size) < n, 1.0 / n, 0.0).astype(spec.config.dtype)
+    return vehicles, trajectories, weights
 
 
-def make_loss(spec: TuneSpec, ctrl0: Controller, trajs):
-    """Mean tracking RMSE (m) over plants × trajectories, as a function of θ."""
-    vehicles, trajectories, n = _batch(spec, trajs)
+def make_loss(spec: TuneSpec, ctrl0: Controller, trajs, devices=None):
+    """Mean tracking RMSE (m) over plants × trajectories as a function of θ, and its data:
+    `loss(theta, *data)`, the batch sharded over the devices."""
+    devices = runner.devices_of(devices)
+    vehicles, trajectories, weights = _batch(spec, trajs, len(devices))
     check_delays(vehicles, spec.config)
     batched = jax.vmap(lambda v, c, t: rollout(v, c, t, spec.config), in_axes=(0, None, 0))
 
-    def loss(theta):
+    def loss(theta, vehicles, trajectories, weights):
         m = batched(vehicles, apply_params(ctrl0, decode(theta, spec)), trajectories)
-        return jnp.mean(m.rmse)
+        return jnp.sum(weights * m.rmse)
 
-    return loss
+    return loss, (vehicles, trajectories, weights)
+
+
+def compile_loss(fn, data, devices=None):
+    """`fn(theta, *data)` jitted with θ replicated and the batch sharded: returns f(θ)."""
+    program = runner.sharded_jit(fn, (False, True, True, True), devices)
+    return lambda theta: program(theta, *data)
 
 
 def value_and_grad(loss, gradient: str):
@@ -262,9 +240,10 @@ def value_and_grad(loss, gradient: str):
     if gradient == "reverse":
         return jax.value_and_grad(loss)
 
-    def fwd(theta):
+    def fwd(theta, *data):
         basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
-        values, derivs = jax.vmap(lambda v: jax.jvp(loss, (theta,), (v,)))(basis)
+        at = lambda th: loss(th, *data)  # noqa: E731
+        values, derivs = jax.vmap(lambda v: jax.jvp(at, (theta,), (v,)))(basis)
         return values[0], derivs
 
     return fwd
@@ -326,12 +305,11 @@ def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
     `resume=True` continues it (bit-identically: the same iterates as an uninterrupted run).
     `stop_after` ends the run after that many iterations, as an interruption would (tests).
     """
-    nominal = controller(spec.controller, PRESETS[spec.vehicle]())   # knows nominal delays only
-    known = known_compensation(nominal, spec.plants[0])             # knows the (first) true plant
-    loss_fn = make_loss(spec, nominal, spec.train)
-    train_loss = jax.jit(loss_fn)
-    test_loss = jax.jit(make_loss(spec, nominal, spec.test))
-    step_fn = jax.jit(value_and_grad(loss_fn, spec.gradient))
+    nominal = controller(spec.controller, spec.base)   # knows the nominal delays only
+    loss_fn, train_data = make_loss(spec, nominal, spec.train)
+    train_loss = compile_loss(loss_fn, train_data)
+    test_loss = compile_loss(*make_loss(spec, nominal, spec.test))
+    step_fn = compile_loss(value_and_grad(loss_fn, spec.gradient), train_data)
     optimizer = _optimizer(spec.optimizer)
     start = initial_values(spec, nominal)
     theta = encode(start, spec)
@@ -379,14 +357,14 @@ def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
         final_value, theta = best
     wall = time.perf_counter() - t0
     final_values = {p: float(v) for p, v in decode(theta, spec).items()}
+    # Raw Λ, Δ are reported with Δ at its known value: the true plant's for a single plant,
+    # the nominal one for a robust tune over random plants.
+    known = known_compensation(nominal, spec.plants[0]) if len(spec.plants) == 1 else nominal
     init_raw, init_leads = report_params(nominal, start, known)
     final_raw, final_leads = report_params(nominal, final_values, known)
-    known_values = dict(zip(("lead_f_xy", "lead_f_z", "lead_eta"),
-                            [float(x) for x in np.asarray(lead_times(known)[0])]
-                            + [float(lead_times(known)[1])]))
-    known_theta = encode({p: known_values.get(p, 1.0) for p in spec.free}, spec)
     return {
-        "name": spec.name, "vehicle": spec.vehicle, "controller": spec.controller,
+        "name": spec.name, "provenance": provenance(spec.raw, "tune"),
+        "vehicle": spec.vehicle, "controller": spec.controller,
         "free": list(spec.free), "gradient_mode": spec.gradient,
         "plants": [{"position_delay": float(p.position_delay), "mixer_delay": float(p.mixer_delay),
                     "motor_gain": float(p.motor_gain)} for p in spec.plants],
@@ -395,15 +373,31 @@ def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
         "initial_rmse_m": {"train": float(train_loss(encode(start, spec))),
                            "test": float(test_loss(encode(start, spec)))},
         "final_rmse_m": {"train": final_value, "test": float(test_loss(theta))},
-        "known_plant_rmse_m": {"train": float(train_loss(known_theta)),
-                               "test": float(test_loss(known_theta)),
-                               "lead_times": known_values},
+        "known_plant_rmse_m": known_plant_rmse(spec, nominal),
         "history": history, "iterations": spec.optimizer["iterations"],
         "wall_s": wall, "first_iteration_s_including_compile": compile_s,
         "sweep_axes": {k: [v] for k, v in final_raw.items() if k.startswith("comp_")},
         "note": "(5.14)/(5.17) see only the lead times; raw parameters assume Δ equal to the "
                 "plant's known value and assign the rest of the lead to Λ⁻¹.",
     }
+
+
+def known_plant_rmse(spec: TuneSpec, nominal: Controller) -> dict:
+    """Mean RMSE (m) when every rollout's compensation is set from its own true plant (the
+    oracle of docs/model.md §4's nominal rule; with random plants, each draw gets its own)."""
+    out = {}
+    for label, trajs in (("train", spec.train), ("test", spec.test)):
+        pairs = [(p, t) for p in spec.plants for t in trajs]
+        ctrls = stack([known_compensation(nominal, p) for p, _ in pairs])
+        m = runner.run_batch(stack([p for p, _ in pairs]), ctrls, stack([t for _, t in pairs]),
+                             spec.config)
+        out[label] = float(np.mean(m.rmse))
+    leads = [lead_times(known_compensation(nominal, p)) for p in spec.plants]
+    out["lead_times"] = [{"lead_f_xy": float(f[0]), "lead_f_z": float(f[1]),
+                          "lead_eta": float(e)} for f, e in leads]
+    out["note"] = ("compensation set from each rollout's own true plant"
+                   + (f" ({len(spec.plants)} random plants)" if len(spec.plants) > 1 else ""))
+    return out
 
 
 def plot_convergence(result: dict, out_file: str) -> None:

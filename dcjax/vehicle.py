@@ -106,22 +106,27 @@ def make_vehicle(*, mass, inertia, arm, kappa, thrust_to_weight, motor_gain, mix
                    attitude_hz=float(attitude_hz), mixer_hz=float(mixer_hz))
 
 
+# The presets' make_vehicle keywords (seed Table 5.1; arm and κ are choices, docs/model.md §1).
+PRESET_PARAMS = {
+    "intel_aero": dict(mass=2.40, inertia=(3.60e-3, 3.60e-3, 7.20e-3), arm=0.30, kappa=0.006,
+                       thrust_to_weight=1.43, motor_gain=50.0, mixer_delay=0.002,
+                       position_delay=0.020, drag_coeff=0.0, name="intel_aero", position_hz=50.0,
+                       attitude_hz=250.0, mixer_hz=500.0),
+    "crazyflie": dict(mass=0.033, inertia=(1.57e-5, 1.66e-5, 2.93e-5), arm=0.046,
+                      kappa=0.005964552, thrust_to_weight=1.41, motor_gain=20.0,
+                      mixer_delay=0.002, position_delay=0.010, drag_coeff=0.0, name="crazyflie",
+                      position_hz=100.0, attitude_hz=500.0, mixer_hz=500.0),
+}
+
+
 def intel_aero(dtype=jnp.float32, **overrides) -> Vehicle:
-    """Intel Aero Ready-to-Fly (seed Table 5.1). arm and κ are SPEC §3 choices."""
-    params = dict(mass=2.40, inertia=(3.60e-3, 3.60e-3, 7.20e-3), arm=0.30, kappa=0.006,
-                  thrust_to_weight=1.43, motor_gain=50.0, mixer_delay=0.002, position_delay=0.020,
-                  name="intel_aero", position_hz=50.0, attitude_hz=250.0, mixer_hz=500.0)
-    params.update(overrides)
-    return make_vehicle(dtype=dtype, **params)
+    """Intel Aero Ready-to-Fly (seed Table 5.1). arm and κ are our choices (docs/model.md §1)."""
+    return make_vehicle(dtype=dtype, **{**PRESET_PARAMS["intel_aero"], **overrides})
 
 
 def crazyflie(dtype=jnp.float32, **overrides) -> Vehicle:
-    """Crazyflie 2.0 (seed Table 5.1). arm is a SPEC choice, κ is Bitcraze's firmware value."""
-    params = dict(mass=0.033, inertia=(1.57e-5, 1.66e-5, 2.93e-5), arm=0.046, kappa=0.005964552,
-                  thrust_to_weight=1.41, motor_gain=20.0, mixer_delay=0.002, position_delay=0.010,
-                  name="crazyflie", position_hz=100.0, attitude_hz=500.0, mixer_hz=500.0)
-    params.update(overrides)
-    return make_vehicle(dtype=dtype, **params)
+    """Crazyflie 2.0 (seed Table 5.1). arm is our choice, κ is Bitcraze's firmware value."""
+    return make_vehicle(dtype=dtype, **{**PRESET_PARAMS["crazyflie"], **overrides})
 
 
 PRESETS = {"intel_aero": intel_aero, "crazyflie": crazyflie}
@@ -166,12 +171,12 @@ def allocation_inverse(vehicle: Vehicle):
 
 
 def max_rotor_thrust(vehicle: Vehicle):
-    """Per-rotor thrust limit η_max = TW·m·|g|/4, N (SPEC §1 choice)."""
+    """Per-rotor thrust limit η_max = TW·m·|g|/4, N (docs/model.md §1 choice)."""
     return vehicle.thrust_to_weight * vehicle.mass * GRAVITY / 4.0
 
 
 def scale_delays(vehicle: Vehicle, scale) -> Vehicle:
-    """The plant with every delay-like quantity multiplied by `scale` (SPEC §7.5): Δ_f, Δ_η and
+    """The plant with every delay-like quantity multiplied by `scale` (docs/model.md §7): Δ_f, Δ_η and
     the motor time constant 1/λ_η (so λ_η is divided by it)."""
     return dataclasses.replace(vehicle, position_delay=vehicle.position_delay * scale,
                                mixer_delay=vehicle.mixer_delay * scale,

@@ -1,9 +1,9 @@
-"""How much margin does the shared gain set have? (SPEC §4: "state the margin you find".)
+"""How much margin does the shared gain set have? (docs/model.md §4: "state the margin you find".)
 
     python scripts/gain_margin.py [--out results/gain_margin.json]
 
 Multiplies every feedback gain of each controller (K_p, K_v, K_I, K_q, K_ω, K_Iω, K_Dω) by one
-factor and reports, per vehicle and controller, the range of factors for which both SPEC paths
+factor and reports, per vehicle and controller, the range of factors for which both standard paths
 (circle, figure-∞) fly 10 s without diverging at nominal delays.
 """
 

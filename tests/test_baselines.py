@@ -3,8 +3,8 @@
 import numpy as np
 
 import dcjax
-from benchmarks.numpy_baseline import run_numpy_batch, run_python_loop
-from dcjax.closed_loop import SimConfig, rollout_batch, stack
+from dcjax.baseline_numpy import run_numpy_batch, run_python_loop
+from dcjax import SimConfig, rollout_batch, stack
 
 # Both are float64 implementations of the same equations in the same order; they differ only
 # in summation order, so RMSE agrees to far better than the required 1e-5 relative.

@@ -8,7 +8,8 @@ import pytest
 import dcjax
 from dcjax import (CONTROLLER_NAMES, SimConfig, circle, controller, crazyflie, figure_eight,
                    hover, intel_aero, rollout, rollout_batch, stack)
-from dcjax.closed_loop import _batch, capacities_for
+from dcjax import runner
+from dcjax.clock import capacities_for
 
 VEHICLES = {"intel_aero": intel_aero, "crazyflie": crazyflie}
 PATHS = {"circle": circle, "figure8": figure_eight}
@@ -67,15 +68,16 @@ def test_new_delays_and_gains_do_not_recompile():
     n = 4
     cfg = SimConfig(duration=1.0)
     base = (stack([veh] * n), stack([controller("comb_dc", veh)] * n), stack([circle()] * n))
-    _batch._clear_cache()
+    program, _ = runner.rollout_program(cfg, False, runner.devices_of())
+    program.clear_cache()
     rollout_batch(*base, config=cfg)
-    assert _batch._cache_size() == 1
+    assert program._cache_size() == 1
     vehicles = stack([intel_aero(position_delay=0.005 * (i + 1), mixer_delay=0.001 * i,
                                  motor_gain=30.0 + i) for i in range(n)])
     ctrls = stack([controller("comb_dc", veh, gains=dcjax.GainSet(kp=1.5 + i)) for i in range(n)])
     trajs = stack([circle(radius=0.5 + i * 0.1, period=3.0) for i in range(n)])
     m = rollout_batch(vehicles, ctrls, trajs, config=cfg)
-    assert _batch._cache_size() == 1, "changing array leaves must not recompile"
+    assert program._cache_size() == 1, "changing array leaves must not recompile"
     assert len(set(np.asarray(m.rmse).round(9).tolist())) == n, "the new values must take effect"
 
 

@@ -24,7 +24,7 @@ def test_reproduce_writes_every_output(reproduced):
 
 
 def test_results_schema_and_coverage(reproduced):
-    records = json.loads((reproduced / "results.json").read_text())
+    records = json.loads((reproduced / "results.json").read_text())["records"]
     keys = {(r["vehicle"], r["trajectory"], r["controller"]) for r in records}
     assert len(records) == len(keys) == 20
     assert {k[0] for k in keys} == {"intel_aero", "crazyflie"}
@@ -37,7 +37,7 @@ def test_results_schema_and_coverage(reproduced):
 
 def test_table_states_every_claim_and_matches_results(reproduced):
     table = (reproduced / "table.md").read_text()
-    records = json.loads((reproduced / "results.json").read_text())
+    records = json.loads((reproduced / "results.json").read_text())["records"]
     for i in range(1, 6):
         assert f"**{i}." in table
     pid = next(r for r in records if (r["vehicle"], r["trajectory"], r["controller"])

@@ -186,7 +186,7 @@ delay_scale = [1.0, 5.0]
     pid_big = next(r for r in rows if r["controller"] == "casc_pid" and r["delay_scale"] == "5.0")
     assert pid_big["diverged"] == "true" and float(pid_big["diverged_at_s"]) > 0
     summary = {s["controller"]: s for s in meta["summary"]}
-    assert summary["casc_pid"]["diverged"] == summary["casc_pid"]["excluded_from_stats"] == 1
+    assert summary["casc_pid"]["diverged"] == 1 and summary["casc_pid"]["rollouts"] == 2
     ok = next(r for r in rows if r["controller"] == "casc_pid" and r["delay_scale"] == "1.0")
     assert summary["casc_pid"]["mean_rmse_m"] == pytest.approx(float(ok["rmse_m"]))
     assert np.isfinite(summary["casc_pid"]["mean_rmse_m"])

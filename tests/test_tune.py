@@ -8,14 +8,18 @@ import numpy as np
 import pytest
 
 from dcjax.controllers import controller
-from dcjax.tune import (apply_params, decode, encode, load_tune, make_loss, parse_tune, tune,
-                        value_and_grad)
+from dcjax.tune import (apply_params, compile_loss, decode, encode, load_tune, make_loss,
+                        parse_tune, tune, value_and_grad)
 from dcjax.vehicle import PRESETS
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # float64 central differences with step 1e-4 in θ on a smooth loss: truncation ~1e-8 relative.
 GRAD_RTOL = 1e-4
 FD_STEP = 1e-4
+# Two splits of one lead time in float64: the only difference is the round-off of 1/(1/τ) vs
+# τ, ~1e-16 relative, which the 2 s closed loop amplifies far less than 1e-9. (In float32 the
+# same check differs by up to 4e-5 between processors: XLA's CPU code generation differs.)
+SPLIT_RTOL = 1e-9
 
 
 def _small(**over):
@@ -35,11 +39,11 @@ def test_gradient_matches_central_finite_differences(gradient, point):
     spec = _small(gradient=gradient,
                   free=["lead_f_xy", "lead_f_z", "lead_eta", "kp_scale"])
     ctrl = controller("comb_dc", PRESETS["crazyflie"](dtype=jnp.float64), dtype=jnp.float64)
-    loss = make_loss(spec, ctrl, spec.train)
+    loss, data = make_loss(spec, ctrl, spec.train)
     theta = jnp.asarray([[-0.8, -1.2, -0.5, 0.1], [0.3, -0.4, -1.0, -0.2],
                          [-0.2, 0.5, 0.2, 0.3]][point], jnp.float64)
-    value, grad = jax.jit(value_and_grad(loss, gradient))(theta)
-    f = jax.jit(loss)
+    value, grad = compile_loss(value_and_grad(loss, gradient), data)(theta)
+    f = compile_loss(loss, data)
     for k in range(theta.shape[0]):
         e = jnp.zeros_like(theta).at[k].set(FD_STEP)
         fd = (float(f(theta + e)) - float(f(theta - e))) / (2 * FD_STEP)
@@ -48,7 +52,7 @@ def test_gradient_matches_central_finite_differences(gradient, point):
 
 
 def test_decode_stays_in_bounds_and_inverts_encode():
-    spec = _small(bounds={"lead_f_xy": [0.005, 0.2]})
+    spec = _small(bounds={"lead_f_xy": {"low": 0.005, "high": 0.2}})
     for theta in (jnp.full(3, -50.0), jnp.full(3, 50.0), jnp.zeros(3)):
         vals = decode(theta, spec)
         for p, v in vals.items():
@@ -62,8 +66,8 @@ def test_decode_stays_in_bounds_and_inverts_encode():
 
 def test_only_lead_times_matter():
     """(5.14)/(5.17) see Λ, Δ only through Λ⁻¹ + Δ: two splits of one lead fly identically."""
-    veh = PRESETS["crazyflie"]()
-    a = controller("comb_dc", veh)
+    veh = PRESETS["crazyflie"](dtype=jnp.float64)
+    a = controller("comb_dc", veh, dtype=jnp.float64)
     b = apply_params(a, {"lead_f_xy": 0.0 + float(1 / a.comp_lambda_f[0] + a.comp_delta_f),
                          "lead_f_z": float(1 / a.comp_lambda_f[1] + a.comp_delta_f),
                          "lead_eta": float(1 / a.comp_lambda_eta + a.comp_delta_eta)})
@@ -71,19 +75,21 @@ def test_only_lead_times_matter():
     from dcjax import figure_eight, simulate
     from dcjax.closed_loop import SimConfig
 
-    cfg = SimConfig(duration=2.0)
-    ra, rb = simulate(veh, a, figure_eight(), cfg).rmse, simulate(veh, b, figure_eight(), cfg).rmse
-    assert float(ra) == pytest.approx(float(rb), rel=1e-5)
+    cfg = SimConfig(duration=2.0, dtype="float64")
+    path = figure_eight(dtype=jnp.float64)
+    ra, rb = simulate(veh, a, path, cfg).rmse, simulate(veh, b, path, cfg).rmse
+    assert float(ra) == pytest.approx(float(rb), rel=SPLIT_RTOL)
 
 
 def test_tuning_reduces_loss_from_a_bad_start_and_matches_grid_optimum():
     """One free lead time: the tuned loss is within 2% of the best point of a dense grid."""
-    spec = _small(free=["lead_eta"], bounds={"lead_eta": [0.002, 0.3]}, dtype="float32",
+    spec = _small(free=["lead_eta"], bounds={"lead_eta": {"low": 0.002, "high": 0.3}},
+                  dtype="float32",
                   optimizer={"iterations": 25, "learning_rate": 0.2})
     result = tune(spec, progress=False)
     assert result["final_rmse_m"]["train"] <= result["initial_rmse_m"]["train"]
     ctrl = controller("comb_dc", PRESETS["crazyflie"]())
-    loss = jax.jit(make_loss(spec, ctrl, spec.train))
+    loss = compile_loss(*make_loss(spec, ctrl, spec.train))
     grid = np.geomspace(0.002, 0.3, 60)
     values = [float(loss(encode({"lead_eta": g}, spec))) for g in grid]
     best = min(values)

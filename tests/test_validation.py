@@ -84,10 +84,11 @@ BAD_INPUTS = [
     ("axis for a family not flown", lambda: _sweep(trajectories=["figure8"],
                                                    grid={"radius": [1.0]}), "applies only to"),
     ("negative swept delay", lambda: _sweep(grid={"mixer_delay": [-0.001, 0.002]}), ">= 0"),
-    ("tune bounds reversed", lambda: parse_tune({"bounds": {"lead_eta": [0.1, 0.01]},
-                                                 "train": {"families": ["circle"]},
-                                                 "test": {"families": ["circle"]}}),
-     "must be < high"),
+    ("tune bounds reversed", lambda: parse_tune({"bounds": {"lead_eta": {"low": 0.1,
+                                                                         "high": 0.01}},
+                                                 "train": {"trajectories": ["circle"]},
+                                                 "test": {"trajectories": ["circle"]}}),
+     "must be <"),
 ]
 
 
@@ -113,7 +114,7 @@ def test_batch_summary_excludes_and_counts_diverged():
     m = dcjax.rollout_batch(batch, dcjax.stack([dcjax.casc_pid(veh_ok)] * 2),
                             dcjax.stack([dcjax.circle()] * 2), cfg)
     s = dcjax.batch_summary(m)
-    assert s["diverged"] == s["excluded_from_stats"] == 1
+    assert s["diverged"] == 1 and s["rollouts"] == 2
     assert s["mean_rmse_m"] == pytest.approx(float(m.rmse[0]))
     assert math.isfinite(s["mean_rmse_m"])
 
@@ -135,8 +136,8 @@ def test_cli_prints_the_message_without_traceback_and_exits_nonzero(tmp_path):
 
 def test_interrupted_tune_resumes_to_the_same_result(tmp_path):
     raw = {"vehicle": "crazyflie", "controller": "mixer_dc", "duration": 0.5,
-           "train": {"families": ["figure8"], "size_scale": [0.6]},
-           "test": {"families": ["circle"], "size_scale": [0.5]},
+           "train": {"trajectories": ["figure8"], "size_scale": [0.6]},
+           "test": {"trajectories": ["circle"], "size_scale": [0.5]},
            "optimizer": {"iterations": 6, "learning_rate": 0.1}}
     spec = parse_tune(raw)
     full = tune(spec, progress=False, state_path=str(tmp_path / "a.json"))
