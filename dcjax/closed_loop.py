@@ -175,10 +175,11 @@ def setup(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfi
         # Δ_f: the attitude loop samples, so a packet counts from its first tick after arrival.
         # Δ_η: at step n the command sent n - Δ_η/dt steps ago arrives σ = frac·dt into the
         # step; before it the previous command (one whole step further back) is in effect.
+        # σ = 0 (whole ticks) gives the held case exactly, and σ stays differentiable.
         delay_f = arrival_ticks(ticks_f)
         whole, frac = split_delay(ticks_eta)
         zero_frac = jnp.zeros_like(frac)
-        delay_eta_start = (whole + (frac > 0).astype(whole.dtype), zero_frac)
+        delay_eta_start = (whole + 1, zero_frac)
         delay_eta_end = (whole, zero_frac)
         switch_at = frac * dt
     else:

@@ -27,13 +27,12 @@ from dcjax.clock import TICK_TOL
 def split_delay(delay_ticks):
     """(n, f): whole and fractional consumer ticks of a delay (computed once per rollout).
 
-    A delay within TICK_TOL of a whole tick is that tick (f = 0), so float32 round-off in Δ/T
-    never turns a whole-tick delay into a blend with the next tap.
+    A delay just below a whole tick (within TICK_TOL, e.g. float32's 1.9999999 for 2 ms / 1 ms)
+    counts as that tick with a tiny negative f, so round-off never picks the wrong tap, and f
+    stays differentiable in the delay everywhere (no snapping to zero).
     """
     whole = jnp.floor(delay_ticks + TICK_TOL)
-    frac = delay_ticks - whole
-    frac = jnp.where(frac > TICK_TOL, frac, jnp.zeros_like(frac))
-    return whole.astype(jnp.int32), frac
+    return whole.astype(jnp.int32), delay_ticks - whole
 
 
 def arrival_ticks(delay_ticks):

@@ -296,6 +296,26 @@ def _load_state(path, theta, state):
             saved["history"], (best_value, jnp.asarray(saved["best_theta"], theta.dtype)))
 
 
+_PROGRAMS: dict = {}
+
+
+def tune_programs(spec: TuneSpec):
+    """(nominal controller, train loss, test loss, loss-and-gradient step) for `spec`, built
+    once per spec object: a resumed tune in the same process does not trace them again."""
+    cached = _PROGRAMS.get(id(spec))
+    if cached is not None and cached[0] is spec:
+        return cached[1]
+    nominal = controller(spec.controller, spec.base)   # knows the nominal delays only
+    loss_fn, train_data = make_loss(spec, nominal, spec.train)
+    programs = (nominal, compile_loss(loss_fn, train_data),
+                compile_loss(*make_loss(spec, nominal, spec.test)),
+                compile_loss(value_and_grad(loss_fn, spec.gradient), train_data))
+    if len(_PROGRAMS) >= 4:
+        _PROGRAMS.clear()
+    _PROGRAMS[id(spec)] = (spec, programs)
+    return programs
+
+
 def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
          resume: bool = False, stop_after: int | None = None):
     """Run the optimisation. Returns the tune.json dict.
@@ -305,11 +325,7 @@ def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
     `resume=True` continues it (bit-identically: the same iterates as an uninterrupted run).
     `stop_after` ends the run after that many iterations, as an interruption would (tests).
     """
-    nominal = controller(spec.controller, spec.base)   # knows the nominal delays only
-    loss_fn, train_data = make_loss(spec, nominal, spec.train)
-    train_loss = compile_loss(loss_fn, train_data)
-    test_loss = compile_loss(*make_loss(spec, nominal, spec.test))
-    step_fn = compile_loss(value_and_grad(loss_fn, spec.gradient), train_data)
+    nominal, train_loss, test_loss, step_fn = tune_programs(spec)
     optimizer = _optimizer(spec.optimizer)
     start = initial_values(spec, nominal)
     theta = encode(start, spec)
@@ -360,6 +376,8 @@ def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
     # Raw Λ, Δ are reported with Δ at its known value: the true plant's for a single plant,
     # the nominal one for a robust tune over random plants.
     known = known_compensation(nominal, spec.plants[0]) if len(spec.plants) == 1 else nominal
+    initial_rmse = {"train": float(train_loss(encode(start, spec))),
+                    "test": float(test_loss(encode(start, spec)))}
     init_raw, init_leads = report_params(nominal, start, known)
     final_raw, final_leads = report_params(nominal, final_values, known)
     return {
@@ -370,10 +388,9 @@ def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
                     "motor_gain": float(p.motor_gain)} for p in spec.plants],
         "initial_params": init_raw, "final_params": final_raw,
         "initial_lead_times": init_leads, "final_lead_times": final_leads,
-        "initial_rmse_m": {"train": float(train_loss(encode(start, spec))),
-                           "test": float(test_loss(encode(start, spec)))},
+        "initial_rmse_m": initial_rmse,
         "final_rmse_m": {"train": final_value, "test": float(test_loss(theta))},
-        "known_plant_rmse_m": known_plant_rmse(spec, nominal),
+        "known_plant_rmse_m": known_plant_rmse(spec, nominal, initial_rmse),
         "history": history, "iterations": spec.optimizer["iterations"],
         "wall_s": wall, "first_iteration_s_including_compile": compile_s,
         "sweep_axes": {k: [v] for k, v in final_raw.items() if k.startswith("comp_")},
@@ -382,11 +399,17 @@ def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
     }
 
 
-def known_plant_rmse(spec: TuneSpec, nominal: Controller) -> dict:
+def known_plant_rmse(spec: TuneSpec, nominal: Controller, initial: dict | None = None) -> dict:
     """Mean RMSE (m) when every rollout's compensation is set from its own true plant (the
     oracle of docs/model.md §4's nominal rule; with random plants, each draw gets its own)."""
     out = {}
+    same = all(all(np.array_equal(np.asarray(getattr(p, k)), np.asarray(getattr(spec.base, k)))
+                   for k in PLANT_KEYS) for p in spec.plants)
     for label, trajs in (("train", spec.train), ("test", spec.test)):
+        if same and initial is not None:
+            # the plant is the nominal one, whose compensation is the tune's starting point
+            out[label] = initial[label]
+            continue
         pairs = [(p, t) for p in spec.plants for t in trajs]
         ctrls = stack([known_compensation(nominal, p) for p, _ in pairs])
         m = runner.run_batch(stack([p for p, _ in pairs]), ctrls, stack([t for _, t in pairs]),

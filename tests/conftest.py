@@ -1,14 +1,23 @@
 """Test configuration: the only place (with the CLI) that changes global JAX config.
 
-x64 is enabled so the float64 checks (gradients against finite differences, the integrator
-against solve_ivp) can run; float32 paths build every array with an explicit dtype, and a test
-checks that a float32 rollout stays float32 with x64 on (no float64 creeping in).
+- x64 is enabled so the float64 checks (gradients against finite differences, the integrator
+  against solve_ivp) can run; float32 paths build every array with an explicit dtype, and a
+  test checks that a float32 rollout stays float32 with x64 on (no float64 creeping in).
+- Two CPU devices, so sharded batches are tested as the CLI runs them on 2 cores.
+- One persistent compilation cache for the whole run, shared with the CLI subprocesses that
+  some tests start (through DCJAX_CACHE_DIR): a program compiled once — the same rollout for
+  the same config and shapes, wherever it is built — is not compiled again within the run.
 """
 
 import os
+import tempfile
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+# Set once by the pytest process; its xdist workers and their subprocesses inherit it.
+CACHE_DIR = os.environ.setdefault("DCJAX_CACHE_DIR", tempfile.mkdtemp(prefix="dcjax-test-xla-"))
 
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_compilation_cache_dir", CACHE_DIR)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

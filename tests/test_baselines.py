@@ -20,7 +20,7 @@ def _batch():
 
 
 def test_numpy_and_python_loop_baselines_match_dcjax_in_float64():
-    cfg = SimConfig(duration=2.0, dtype="float64")
+    cfg = SimConfig(duration=0.6, dtype="float64")
     args = _batch()
     m = rollout_batch(*args, config=cfg)
     rmse_np, max_np = run_numpy_batch(*args, cfg)

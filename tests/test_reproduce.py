@@ -12,7 +12,7 @@ from dcjax.reproduce import evaluate_claims
 @pytest.fixture(scope="module")
 def reproduced(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce")
-    assert main(["--no-cache", "reproduce", "--out", str(out), "--delay-scales", "1,3,6"]) == 0
+    assert main(["reproduce", "--out", str(out), "--delay-scales", "1,3,6"]) == 0
     return out
 
 

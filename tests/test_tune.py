@@ -1,5 +1,6 @@
 """Autotuning: gradients against finite differences, parameterisation, and optimality."""
 
+import functools
 import os
 
 import jax
@@ -9,7 +10,7 @@ import pytest
 
 from dcjax.controllers import controller
 from dcjax.tune import (apply_params, compile_loss, decode, encode, load_tune, make_loss,
-                        parse_tune, tune, value_and_grad)
+                        parse_tune, tune, tune_programs, value_and_grad)
 from dcjax.vehicle import PRESETS
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -33,17 +34,22 @@ def _small(**over):
     return parse_tune(raw)
 
 
+@functools.lru_cache(maxsize=None)
+def _gradient_programs(gradient):
+    """The loss and its gradient, compiled once per mode for every test point."""
+    spec = _small(gradient=gradient, free=["lead_f_xy", "lead_f_z", "lead_eta", "kp_scale"])
+    ctrl = controller("comb_dc", PRESETS["crazyflie"](dtype=jnp.float64), dtype=jnp.float64)
+    loss, data = make_loss(spec, ctrl, spec.train)
+    return compile_loss(value_and_grad(loss, gradient), data), compile_loss(loss, data)
+
+
 @pytest.mark.parametrize("gradient", ["forward", "reverse"])
 @pytest.mark.parametrize("point", [0, 1, 2])
 def test_gradient_matches_central_finite_differences(gradient, point):
-    spec = _small(gradient=gradient,
-                  free=["lead_f_xy", "lead_f_z", "lead_eta", "kp_scale"])
-    ctrl = controller("comb_dc", PRESETS["crazyflie"](dtype=jnp.float64), dtype=jnp.float64)
-    loss, data = make_loss(spec, ctrl, spec.train)
+    step, f = _gradient_programs(gradient)
     theta = jnp.asarray([[-0.8, -1.2, -0.5, 0.1], [0.3, -0.4, -1.0, -0.2],
                          [-0.2, 0.5, 0.2, 0.3]][point], jnp.float64)
-    value, grad = compile_loss(value_and_grad(loss, gradient), data)(theta)
-    f = compile_loss(loss, data)
+    value, grad = step(theta)
     for k in range(theta.shape[0]):
         e = jnp.zeros_like(theta).at[k].set(FD_STEP)
         fd = (float(f(theta + e)) - float(f(theta - e))) / (2 * FD_STEP)
@@ -88,8 +94,7 @@ def test_tuning_reduces_loss_from_a_bad_start_and_matches_grid_optimum():
                   optimizer={"iterations": 25, "learning_rate": 0.2})
     result = tune(spec, progress=False)
     assert result["final_rmse_m"]["train"] <= result["initial_rmse_m"]["train"]
-    ctrl = controller("comb_dc", PRESETS["crazyflie"]())
-    loss = compile_loss(*make_loss(spec, ctrl, spec.train))
+    _, loss, _, _ = tune_programs(spec)       # the tune's own compiled training loss
     grid = np.geomspace(0.002, 0.3, 60)
     values = [float(loss(encode({"lead_eta": g}, spec))) for g in grid]
     best = min(values)

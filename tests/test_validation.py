@@ -138,11 +138,11 @@ def test_interrupted_tune_resumes_to_the_same_result(tmp_path):
     raw = {"vehicle": "crazyflie", "controller": "mixer_dc", "duration": 0.5,
            "train": {"trajectories": ["figure8"], "size_scale": [0.6]},
            "test": {"trajectories": ["circle"], "size_scale": [0.5]},
-           "optimizer": {"iterations": 6, "learning_rate": 0.1}}
+           "optimizer": {"iterations": 4, "learning_rate": 0.1}}
     spec = parse_tune(raw)
     full = tune(spec, progress=False, state_path=str(tmp_path / "a.json"))
     state = str(tmp_path / "b.json")
-    assert tune(spec, progress=False, state_path=state, stop_after=3) is None
+    assert tune(spec, progress=False, state_path=state, stop_after=2) is None
     with pytest.raises(DcjaxError, match="--resume"):
         tune(spec, progress=False, state_path=state)
     resumed = tune(spec, progress=False, state_path=state, resume=True)

@@ -1,0 +1,160 @@
+"""Delays that behave like delays: exact arrival at a sampling consumer, exact sub-step motor
+switching, agreement with interpolation at whole ticks, and gradients in Δ_η."""
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dcjax
+from dcjax import SimConfig, runner
+from dcjax.delay import (arrival_ticks, delay_line_prefill, delay_line_push, delay_line_read,
+                         split_delay)
+from dcjax.motors import switch_decays, switched_motor_response
+
+F64 = jnp.float64
+# float64 identities (exact arrival vs interpolation at whole ticks): the two programs do the
+# same arithmetic but for a factor e^{-λ·0} = 1 on an unused tap, so they agree to round-off.
+IDENTITY_RTOL_F64 = 1e-12
+# Central differences in float64 with h = 2e-6 s inside one tick: truncation ~h²·f''' ~1e-9.
+GRAD_RTOL = 2e-4
+# One-sided differences at a kink (whole ticks): truncation ~h·f''/2 relative to f', ~1e-3.
+ONE_SIDED_RTOL = 2e-3
+FD_H = 2e-6
+
+
+@pytest.mark.parametrize("delay,expected", [(0.0, 0), (2.0, 2), (2.25, 3), (2.999, 3),
+                                            (1.99999, 2), (3.00001, 3)])
+def test_sampling_consumer_uses_the_first_tick_at_or_after_arrival(delay, expected):
+    """An impulse sent at tick 5 arrives at 5 + delay and is read from tick ceil(5 + delay)."""
+    n, cap = 30, 16
+
+    def body(buf, xs):
+        i, x = xs
+        buf = delay_line_push(buf, i, x)
+        return buf, delay_line_read(buf, i, arrival_ticks(jnp.asarray(delay, F64)))
+
+    signal = jnp.zeros((n, 1), F64).at[5].set(1.0)
+    out = jax.lax.scan(body, jnp.zeros((cap, 1), F64), (jnp.arange(n), signal))[1][:, 0]
+    assert np.argmax(np.asarray(out)) == 5 + expected and float(np.sum(out)) == 1.0
+
+
+@pytest.mark.parametrize("delay_ms", [0.0, 1.0, 2.0, 2.5, 3.3, 7.75])
+def test_motor_switches_at_the_arrival_instant_inside_the_step(delay_ms):
+    """A 1 N command step sent at t = 0 reaches the motors at Δ_η: η(t) = 1 - e^{-λ(t - Δ_η)}
+    exactly at every physics step, whatever the fraction of a step Δ_η is (the closed loop's
+    two reads and its switched response, as in `closed_loop.setup`/`physics_step`)."""
+    lam, dt, n, r = 20.0, 1e-3, 40, 2          # λ_η, physics step, steps, steps per mixer tick
+    d = jnp.asarray(delay_ms * 1e-3 / dt, F64)
+    whole, frac = split_delay(d)
+    start, end = (whole + 1, 0.0), (whole, 0.0)
+    decays = switch_decays(jnp.asarray(lam, F64), dt, frac * dt)
+    history = jnp.zeros((8, 4), F64)
+
+    def body(carry, i):
+        buf, eta = carry
+        buf = jax.lax.cond(i % r == 0, lambda b: delay_line_push(b, i // r, jnp.ones(4, F64)),
+                           lambda b: b, buf)
+        u_s = delay_line_read(buf, i, start, r)
+        u_e = delay_line_read(buf, i, end, r)
+        eta = switched_motor_response(eta, u_s, u_e, decays)
+        return (buf, eta), eta
+
+    buf0 = delay_line_prefill(history, 8)
+    _, eta = jax.lax.scan(body, (buf0, jnp.zeros(4, F64)), jnp.arange(n))
+    t = (np.arange(n) + 1) * dt
+    dead = delay_ms * 1e-3
+    expected = np.where(t > dead, 1.0 - np.exp(-lam * (t - dead)), 0.0)
+    np.testing.assert_allclose(np.asarray(eta)[:, 0], expected, atol=1e-12)
+
+
+def _standard(dtype):
+    out = []
+    for make in (dcjax.intel_aero, dcjax.crazyflie):
+        veh = make(dtype=dtype)
+        for path in (dcjax.circle, dcjax.figure_eight):
+            for c in dcjax.CONTROLLER_NAMES:
+                out.append((veh, dcjax.controller(c, veh, dtype=dtype), path(dtype=dtype)))
+    return out
+
+
+def test_chapter_tables_unchanged_at_whole_tick_delays(dtype="float64", rtol=IDENTITY_RTOL_F64):
+    """The nominal delays are whole ticks (Δ_f = 5 attitude ticks, Δ_η = 2 steps on both
+    presets): exact arrival and interpolation fly the chapter's experiment identically, in
+    float64 to round-off. (float32 against float64 is test_closed_loop's business; in float32
+    the two reads differ by their programs' round-off, measured up to 2.2e-5 relative.)"""
+    jdt = jnp.dtype(dtype)
+    rows = _standard(jdt)
+    by_vehicle = {}
+    for v, c, t in rows:
+        by_vehicle.setdefault(v.name, []).append((v, c, t))
+    for items in by_vehicle.values():
+        args = [dcjax.stack(list(col)) for col in zip(*items)]
+        a = runner.run_batch(*args, SimConfig(duration=4.2, dtype=dtype, delay_read="exact"))
+        b = runner.run_batch(*args, SimConfig(duration=4.2, dtype=dtype,
+                                              delay_read="interpolate"))
+        np.testing.assert_allclose(a.rmse, b.rmse, rtol=rtol)
+        np.testing.assert_allclose(a.max_err, b.max_err, rtol=rtol)
+
+
+def test_fractional_delays_differ_between_the_semantics():
+    """Off whole ticks the two reads are different models (the test above can fail)."""
+    veh = dcjax.crazyflie(position_delay=0.0113)
+    ctrl, path = dcjax.comb_dc(veh), dcjax.figure_eight()
+    cfg = SimConfig(duration=2.0)
+    exact = dcjax.simulate(veh, ctrl, path, cfg)
+    interp = dcjax.simulate(veh, ctrl, path, SimConfig(duration=2.0, delay_read="interpolate"))
+    rounded_up = dcjax.simulate(dcjax.crazyflie(position_delay=0.012), ctrl, path, cfg)
+    assert float(exact.rmse) != pytest.approx(float(interp.rmse), rel=1e-3)
+    assert float(exact.rmse) == pytest.approx(float(rounded_up.rmse), rel=1e-6)
+
+
+@functools.lru_cache(maxsize=None)
+def _mixer_delay_programs():
+    """RMSE(Δ_η) and its forward- and reverse-mode derivatives, compiled once for all cases."""
+    cfg = SimConfig(duration=1.0, dtype="float64")
+    base = dcjax.crazyflie(dtype=F64)
+    ctrl, path = dcjax.comb_dc(base, dtype=F64), dcjax.figure_eight(dtype=F64)
+
+    def f(d):
+        return dcjax.rollout(dataclasses.replace(base, mixer_delay=d), ctrl, path, cfg).rmse
+
+    jvp = jax.jit(lambda x: jax.jvp(f, (x,), (jnp.ones_like(x),)))     # (value, derivative)
+    return (lambda x: jvp(x)[0]), (lambda x: jvp(x)[1]), jax.jit(jax.grad(f))
+
+
+@pytest.mark.parametrize("delay_ms", [1.6, 2.0, 2.5, 3.0, 3.7])
+def test_gradient_in_mixer_delay_matches_finite_differences_across_whole_ticks(delay_ms):
+    """d RMSE / d Δ_η exists with exact sub-step switching (forward and reverse mode), equals
+    central differences inside a tick, and at a whole tick the right-hand difference."""
+    f, jvp, grad = _mixer_delay_programs()
+    d = jnp.asarray(delay_ms * 1e-3, F64)
+    fwd, rev = float(jvp(d)), float(grad(d))
+    whole_tick = abs(delay_ms - round(delay_ms)) < 1e-9
+    if whole_tick:       # a kink: the gradient is the right-hand derivative
+        fd = (float(f(d + FD_H)) - float(f(d))) / FD_H
+        tol = ONE_SIDED_RTOL
+    else:
+        fd = (float(f(d + FD_H)) - float(f(d - FD_H))) / (2 * FD_H)
+        tol = GRAD_RTOL
+    assert fwd == pytest.approx(rev, rel=1e-8)
+    assert fwd == pytest.approx(fd, rel=tol), (fwd, fd)
+    assert abs(fd) > 1e-3, "the loss must depend on Δ_η"
+
+
+def test_error_grows_smoothly_with_mixer_delay():
+    """No steps between whole ticks: the RMSE over Δ_η 1.8-2.2 ms is monotone and its jumps
+    between 0.05 ms neighbours are small against its change over the range."""
+    cfg = SimConfig(duration=2.0)
+    delays = np.linspace(0.0018, 0.0022, 9)
+    veh = dcjax.crazyflie()
+    vehicles = dcjax.stack([dcjax.crazyflie(mixer_delay=float(d)) for d in delays])
+    ctrls = dcjax.stack([dcjax.diff_flat(veh)] * len(delays))
+    paths = dcjax.stack([dcjax.figure_eight()] * len(delays))
+    rmse = runner.run_batch(vehicles, ctrls, paths, cfg).rmse
+    steps = np.diff(rmse)
+    assert np.all(steps > 0)
+    assert np.max(steps) < 0.4 * (rmse[-1] - rmse[0])
