@@ -4,6 +4,10 @@
   against solve_ivp) can run; float32 paths build every array with an explicit dtype, and a
   test checks that a float32 rollout stays float32 with x64 on (no float64 creeping in).
 - Two CPU devices, so sharded batches are tested as the CLI runs them on 2 cores.
+- XLA's cheaper backend optimisation: the suite is mostly compilation (two thirds of its time
+  at the default level), and -O0 without LLVM's expensive passes compiles a rollout in 2/3 of
+  the time and runs it ~2.5x slower. Results differ from the default build by float32
+  round-off only (1.6e-6 relative measured on a 4 s rollout), inside every named tolerance.
 - One persistent compilation cache for the whole run, shared with the CLI subprocesses that
   some tests start (through DCJAX_CACHE_DIR): a program compiled once — the same rollout for
   the same config and shapes, wherever it is built — is not compiled again within the run.
@@ -12,7 +16,8 @@
 import os
 import tempfile
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2 "
+                      "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
 # Set once by the pytest process; its xdist workers and their subprocesses inherit it.
 CACHE_DIR = os.environ.setdefault("DCJAX_CACHE_DIR", tempfile.mkdtemp(prefix="dcjax-test-xla-"))
 

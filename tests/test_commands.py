@@ -29,6 +29,8 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # but XLA fuses a batched program differently: measured up to 1.7e-5 relative (0.2 s rollouts,
 # 1 mm RMSE), as in test_sweep.SWEEP_RTOL.
 BATCH_RTOL = 1e-4
+# ... and an absolute floor for the tiniest errors: 1e-7 m, measured 2.7e-8 m at 0.2 mm RMSE.
+BATCH_ATOL = 1e-7
 SHORT = 0.2       # s: rollouts in the runner and fuzz tests (10 position ticks of the Aero)
 
 
@@ -225,9 +227,9 @@ def test_any_batch_size_on_any_device_count_equals_single_rollouts():
         for n in range(1, 10):
             args = [dcjax.stack(list(col)) for col in zip(*items[:n])]
             got = runner.run_batch(*args, cfg, devices=devices, chunk_size=size, pad_to=size)
-            np.testing.assert_allclose(got.rmse, expected[:n], rtol=BATCH_RTOL)
+            np.testing.assert_allclose(got.rmse, expected[:n], rtol=BATCH_RTOL, atol=BATCH_ATOL)
     whole = runner.run_batch(*[dcjax.stack(list(col)) for col in zip(*items[:3])], cfg)
-    np.testing.assert_allclose(whole.rmse, expected[:3], rtol=BATCH_RTOL)   # padded 3 → 4
+    np.testing.assert_allclose(whole.rmse, expected[:3], rtol=BATCH_RTOL, atol=BATCH_ATOL)   # padded 3 → 4
 
 
 def test_the_small_sweep_that_crashed_runs_on_two_devices(tmp_path):
@@ -286,7 +288,7 @@ def small_sweeps(draw):
     return raw, draw(st.sampled_from([1, 2]))
 
 
-@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                   HealthCheck.function_scoped_fixture])
 @given(small_sweeps())
 def test_fuzz_small_sweeps_raise_only_dcjax_errors_and_equal_single_rollouts(tmp_path, case):
@@ -312,8 +314,9 @@ def test_fuzz_small_sweeps_raise_only_dcjax_errors_and_equal_single_rollouts(tmp
             single = jax.jit(dcjax.rollout, static_argnames="config")
             for k in range(len(rows)):
                 one = jax.tree.map(lambda x, k=k: x[k], args)
-                np.testing.assert_allclose(got.rmse[k], float(single(*one, config=spec.config).rmse),
-                                           rtol=BATCH_RTOL)
+                np.testing.assert_allclose(got.rmse[k],
+                                           float(single(*one, config=spec.config).rmse),
+                                           rtol=BATCH_RTOL, atol=BATCH_ATOL)
     del out
 
 

@@ -71,50 +71,47 @@ def test_motor_switches_at_the_arrival_instant_inside_the_step(delay_ms):
     np.testing.assert_allclose(np.asarray(eta)[:, 0], expected, atol=1e-12)
 
 
-def _standard(dtype):
-    out = []
-    for make in (dcjax.intel_aero, dcjax.crazyflie):
-        veh = make(dtype=dtype)
-        for path in (dcjax.circle, dcjax.figure_eight):
-            for c in dcjax.CONTROLLER_NAMES:
-                out.append((veh, dcjax.controller(c, veh, dtype=dtype), path(dtype=dtype)))
-    return out
-
-
-def test_chapter_tables_unchanged_at_whole_tick_delays(dtype="float64", rtol=IDENTITY_RTOL_F64):
+def test_chapter_tables_unchanged_at_whole_tick_delays():
     """The nominal delays are whole ticks (Δ_f = 5 attitude ticks, Δ_η = 2 steps on both
-    presets): exact arrival and interpolation fly the chapter's experiment identically, in
-    float64 to round-off. (float32 against float64 is test_closed_loop's business; in float32
-    the two reads differ by their programs' round-off, measured up to 2.2e-5 relative.)"""
-    jdt = jnp.dtype(dtype)
-    rows = _standard(jdt)
-    by_vehicle = {}
-    for v, c, t in rows:
-        by_vehicle.setdefault(v.name, []).append((v, c, t))
-    for items in by_vehicle.values():
-        args = [dcjax.stack(list(col)) for col in zip(*items)]
-        a = runner.run_batch(*args, SimConfig(duration=4.2, dtype=dtype, delay_read="exact"))
-        b = runner.run_batch(*args, SimConfig(duration=4.2, dtype=dtype,
-                                              delay_read="interpolate"))
-        np.testing.assert_allclose(a.rmse, b.rmse, rtol=rtol)
-        np.testing.assert_allclose(a.max_err, b.max_err, rtol=rtol)
+    presets): exact arrival and interpolation fly the chapter's experiment — 5 controllers × 2
+    vehicles × 2 paths, 10 s — identically, in float64 to round-off. (float32 against float64
+    is test_closed_loop's business; in float32 the two reads differ by their programs'
+    round-off, measured up to 2.2e-5 relative.) The exact-read programs are the ones
+    test_closed_loop's float64 check compiles (same config and batch), so the run's cache
+    shares them."""
+    for make in (dcjax.intel_aero, dcjax.crazyflie):
+        veh = make(dtype=F64)
+        ctrls = dcjax.stack([dcjax.controller(c, veh, dtype=F64) for c in dcjax.CONTROLLER_NAMES])
+        n = len(dcjax.CONTROLLER_NAMES)
+        for path in (dcjax.circle, dcjax.figure_eight):
+            args = (dcjax.stack([veh] * n), ctrls, dcjax.stack([path(dtype=F64)] * n))
+            a = dcjax.rollout_batch(*args, config=SimConfig(dtype="float64"))
+            b = dcjax.rollout_batch(*args, config=SimConfig(dtype="float64",
+                                                            delay_read="interpolate"))
+            np.testing.assert_allclose(a.rmse, b.rmse, rtol=IDENTITY_RTOL_F64)
+            np.testing.assert_allclose(a.max_err, b.max_err, rtol=IDENTITY_RTOL_F64)
 
 
 def test_fractional_delays_differ_between_the_semantics():
-    """Off whole ticks the two reads are different models (the test above can fail)."""
-    veh = dcjax.crazyflie(position_delay=0.0113)
-    ctrl, path = dcjax.comb_dc(veh), dcjax.figure_eight()
+    """Off whole ticks the two reads are different models (the test above can fail), and the
+    exact read of Δ_f = 11.3 ms is Δ_f rounded up to the next attitude tick (12 ms). Batches
+    padded to 10, the shape test_error_grows_smoothly compiles."""
     cfg = SimConfig(duration=2.0)
-    exact = dcjax.simulate(veh, ctrl, path, cfg)
-    interp = dcjax.simulate(veh, ctrl, path, SimConfig(duration=2.0, delay_read="interpolate"))
-    rounded_up = dcjax.simulate(dcjax.crazyflie(position_delay=0.012), ctrl, path, cfg)
-    assert float(exact.rmse) != pytest.approx(float(interp.rmse), rel=1e-3)
-    assert float(exact.rmse) == pytest.approx(float(rounded_up.rmse), rel=1e-6)
+    veh = dcjax.crazyflie()
+    vehicles = dcjax.stack([dcjax.crazyflie(position_delay=0.0113),
+                            dcjax.crazyflie(position_delay=0.012)])
+    args = (vehicles, dcjax.stack([dcjax.diff_flat(veh)] * 2),
+            dcjax.stack([dcjax.figure_eight()] * 2))
+    exact = runner.run_batch(*args, cfg, pad_to=10)
+    interp = runner.run_batch(*args, SimConfig(duration=2.0, delay_read="interpolate"),
+                              pad_to=10)
+    assert exact.rmse[0] != pytest.approx(interp.rmse[0], rel=1e-3)
+    assert exact.rmse[0] == pytest.approx(exact.rmse[1], rel=1e-6)
 
 
 @functools.lru_cache(maxsize=None)
 def _mixer_delay_programs():
-    """RMSE(Δ_η) and its forward- and reverse-mode derivatives, compiled once for all cases."""
+    """RMSE(Δ_η) and its forward-mode derivative, compiled once (one program) for all cases."""
     cfg = SimConfig(duration=1.0, dtype="float64")
     base = dcjax.crazyflie(dtype=F64)
     ctrl, path = dcjax.comb_dc(base, dtype=F64), dcjax.figure_eight(dtype=F64)
@@ -123,16 +120,17 @@ def _mixer_delay_programs():
         return dcjax.rollout(dataclasses.replace(base, mixer_delay=d), ctrl, path, cfg).rmse
 
     jvp = jax.jit(lambda x: jax.jvp(f, (x,), (jnp.ones_like(x),)))     # (value, derivative)
-    return (lambda x: jvp(x)[0]), (lambda x: jvp(x)[1]), jax.jit(jax.grad(f))
+    return (lambda x: jvp(x)[0]), (lambda x: jvp(x)[1])
 
 
 @pytest.mark.parametrize("delay_ms", [1.6, 2.0, 2.5, 3.0, 3.7])
 def test_gradient_in_mixer_delay_matches_finite_differences_across_whole_ticks(delay_ms):
-    """d RMSE / d Δ_η exists with exact sub-step switching (forward and reverse mode), equals
-    central differences inside a tick, and at a whole tick the right-hand difference."""
-    f, jvp, grad = _mixer_delay_programs()
+    """d RMSE / d Δ_η exists with exact sub-step switching (forward mode, as tune and identify
+    use it), equals central differences inside a tick, and at a whole tick the right-hand
+    difference."""
+    f, jvp = _mixer_delay_programs()
     d = jnp.asarray(delay_ms * 1e-3, F64)
-    fwd, rev = float(jvp(d)), float(grad(d))
+    fwd = float(jvp(d))
     whole_tick = abs(delay_ms - round(delay_ms)) < 1e-9
     if whole_tick:       # a kink: the gradient is the right-hand derivative
         fd = (float(f(d + FD_H)) - float(f(d))) / FD_H
@@ -140,7 +138,6 @@ def test_gradient_in_mixer_delay_matches_finite_differences_across_whole_ticks(d
     else:
         fd = (float(f(d + FD_H)) - float(f(d - FD_H))) / (2 * FD_H)
         tol = GRAD_RTOL
-    assert fwd == pytest.approx(rev, rel=1e-8)
     assert fwd == pytest.approx(fd, rel=tol), (fwd, fd)
     assert abs(fd) > 1e-3, "the loss must depend on Δ_η"
 

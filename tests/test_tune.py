@@ -91,7 +91,7 @@ def test_tuning_reduces_loss_from_a_bad_start_and_matches_grid_optimum():
     """One free lead time: the tuned loss is within 2% of the best point of a dense grid."""
     spec = _small(free=["lead_eta"], bounds={"lead_eta": {"low": 0.002, "high": 0.3}},
                   dtype="float32",
-                  optimizer={"iterations": 25, "learning_rate": 0.2})
+                  optimizer={"iterations": 15, "learning_rate": 0.2})
     result = tune(spec, progress=False)
     assert result["final_rmse_m"]["train"] <= result["initial_rmse_m"]["train"]
     _, loss, _, _ = tune_programs(spec)       # the tune's own compiled training loss
@@ -102,7 +102,7 @@ def test_tuning_reduces_loss_from_a_bad_start_and_matches_grid_optimum():
     assert set(result) >= {"initial_params", "final_params", "initial_lead_times",
                            "final_lead_times", "initial_rmse_m", "final_rmse_m", "history",
                            "wall_s"}
-    assert len(result["history"]) == 25
+    assert len(result["history"]) == 15
 
 
 def test_ready_tune_configs_parse():
