@@ -78,8 +78,7 @@ def simulate_casc_pid(vehicle, ctrl, traj, carry, consts, loops, dt):
     b, b_inv, eta_max = consts.alloc, consts.alloc_inv, consts.eta_max
     decays = consts.decays          # per RK4 stage: e^{-λ min(s,σ)}, e^{-λ (s-σ)⁺}
     nf, ff = consts.delay_f[0].astype(np.int64), consts.delay_f[1]
-    ns, fs = consts.delay_eta_start[0].astype(np.int64), consts.delay_eta_start[1]
-    ne, fe = consts.delay_eta_end[0].astype(np.int64), consts.delay_eta_end[1]
+    ne, fe = consts.delay_eta[0].astype(np.int64), consts.delay_eta[1]
     dt_mix = dt * loops.steps_per_mixer
     dt_pos = dt_mix * loops.mixers_per_attitude * loops.attitudes_per_position
     body = carry.body
@@ -137,8 +136,9 @@ def simulate_casc_pid(vehicle, ctrl, traj, carry, consts, loops, dt):
             wrench = np.concatenate([thrust[:, None], torque], 1)
             u = np.clip(np.einsum("bij,bj->bi", b_inv, wrench), 0.0, eta_max[:, None])
             u_line[:, (k // loops.steps_per_mixer) % u_line.shape[1]] = u
-        # Δ_η: the command in effect at the step's start, and the one that arrives inside it
-        u_s = _read(u_line, k, ns, fs, loops.steps_per_mixer)
+        # Δ_η: the command in effect at the step's start (one whole step older), and the one
+        # that arrives inside it (the start one only matters when the switch is inside)
+        u_s = _read(u_line, k, ne + 1, np.zeros_like(fe), loops.steps_per_mixer)
         u_d = _read(u_line, k, ne, fe, loops.steps_per_mixer)
 
         def motors(before, after):

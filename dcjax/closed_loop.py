@@ -85,6 +85,7 @@ class Carry:
     command: AttitudeCommand     # attitude loop's held output
     force_line: jax.Array        # Δ_f ring buffer: position-loop packets (its held output)
     motor_line: jax.Array        # Δ_η ring buffer: mixer commands u (its held output)
+    motor_command: jax.Array     # u′, the delayed command in effect at the end of the last step
     sum_sq: jax.Array
     max_sq: jax.Array
     diverged_at: jax.Array
@@ -143,8 +144,7 @@ class Constants:
     eta_max: jax.Array
     decays: tuple          # motors' switch_decays at s = 0, dt/2, dt (the RK4 stage times)
     delay_f: tuple         # Δ_f as the (whole, fraction) attitude ticks the read uses
-    delay_eta_start: tuple  # Δ_η read of the command in effect at a step's start, physics steps
-    delay_eta_end: tuple    # ... and of the one in effect after the in-step switch
+    delay_eta: tuple       # Δ_η read of the command in effect after a step's switch, steps
 
 
 jax.tree_util.register_dataclass(
@@ -178,25 +178,24 @@ def setup(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfi
         # σ = 0 (whole ticks) gives the held case exactly, and σ stays differentiable.
         delay_f = arrival_ticks(ticks_f)
         whole, frac = split_delay(ticks_eta)
-        zero_frac = jnp.zeros_like(frac)
-        delay_eta_start = (whole + 1, zero_frac)
-        delay_eta_end = (whole, zero_frac)
+        delay_eta = (whole, jnp.zeros_like(frac))
         switch_at = frac * dt
     else:
         delay_f = split_delay(ticks_f)
-        delay_eta_start = delay_eta_end = split_delay(ticks_eta)
+        delay_eta = split_delay(ticks_eta)
         switch_at = jnp.zeros_like(ticks_eta)
     consts = Constants(
         alloc=allocation_matrix(vehicle), alloc_inv=allocation_inverse(vehicle),
         eta_max=max_rotor_thrust(vehicle),
         decays=tuple(switch_decays(vehicle.motor_gain, s, switch_at) for s in (0.0, 0.5 * dt, dt)),
-        delay_f=delay_f, delay_eta_start=delay_eta_start, delay_eta_end=delay_eta_end)
+        delay_f=delay_f, delay_eta=delay_eta)
 
     sample_times_f = -jnp.arange(cap_f).astype(dtype) * dt_pos
     history_f = jax.vmap(lambda t: reference_packet(vehicle, ctrl, traj, t, dt_pos))(
         sample_times_f)
     sample_times_eta = -jnp.arange(cap_eta).astype(dtype) * dt_mix
     history_eta = jax.vmap(lambda t: reference_rotor_thrusts(vehicle, traj, t))(sample_times_eta)
+    motor_line = delay_line_prefill(history_eta, cap_eta)
     zero = jnp.zeros((), dtype)
     body0 = reference_body_state(traj, zero)
     f0, f_prev = reference_force(vehicle, traj, zero), reference_force(vehicle, traj, -dt_pos)
@@ -211,7 +210,10 @@ def setup(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfi
         mixer_state=MixerState(prev_torque=wrench0[1:], torque_rate=jnp.zeros(3, dtype)),
         command=attitude_control(history_f[0], body0),
         force_line=delay_line_prefill(history_f, cap_f),
-        motor_line=delay_line_prefill(history_eta, cap_eta),
+        motor_line=motor_line,
+        # in effect just before t = 0: the command one whole step older than the first read
+        motor_command=delay_line_read(motor_line, 0, (delay_eta[0] + 1, delay_eta[1]),
+                                      loops.steps_per_mixer),
         sum_sq=zero, max_sq=zero, diverged_at=-jnp.ones((), dtype),
         step=jnp.zeros((), jnp.int32),
     )
@@ -229,9 +231,10 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
     bound_sq = config.divergence_bound**2
 
     def physics_step(c: Carry, _):
-        u_start = delay_line_read(c.motor_line, c.step, consts.delay_eta_start,
-                                  loops.steps_per_mixer)
-        u_delayed = delay_line_read(c.motor_line, c.step, consts.delay_eta_end,
+        # The command in effect at this step's start is the one in effect at the last step's
+        # end (carried, so one read per step); it matters only when a switch falls inside.
+        u_start = c.motor_command
+        u_delayed = delay_line_read(c.motor_line, c.step, consts.delay_eta,
                                     loops.steps_per_mixer)
 
         def wrench_at(stage):
@@ -247,7 +250,8 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
         sq = jnp.sum((body.pos - p_d) ** 2)
         bad = ~(sq <= bound_sq)        # also true for NaN
         diverged_at = jnp.where((c.diverged_at < 0) & bad, t, c.diverged_at)
-        c = dataclasses.replace(c, body=body, eta=eta, sum_sq=c.sum_sq + sq,
+        c = dataclasses.replace(c, body=body, eta=eta, motor_command=u_delayed,
+                                sum_sq=c.sum_sq + sq,
                                 max_sq=jnp.maximum(c.max_sq, sq), diverged_at=diverged_at,
                                 step=step)
         out = (Trace(t=t, pos=body.pos, pos_d=p_d, vel=body.vel, quat=body.quat, eta=eta,

@@ -36,7 +36,7 @@ from dcjax.vocabulary import (SIM_KEYS, parse_controllers, parse_int, parse_name
 KINDS = ("position_delay", "mixer_delay", "delay_scale")
 UNITS = {"position_delay": "s", "mixer_delay": "s", "delay_scale": ""}
 RESOLUTION = {"position_delay": 0.0005, "mixer_delay": 0.0005, "delay_scale": 0.05}
-DEFAULT_RANGES = {"position_delay": (0.0, 0.1), "mixer_delay": (0.0, 0.05),
+DEFAULT_RANGES = {"position_delay": (0.0, 0.2), "mixer_delay": (0.0, 0.05),
                   "delay_scale": (0.05, 8.0)}
 TOP_KEYS = ({"name", "description", "vehicles", "controllers", "trajectories", "budget_cm",
              "compensators", "margins", "ranges", "coarse_points", "position_delay_capacity",
@@ -289,7 +289,7 @@ def _cell(rec) -> str:
     else:
         fmt = lambda v: f"{v * 1e3:.1f}"  # noqa: E731
     if rec["censored"] == "below_range":
-        return f"< {fmt(rec['range'][0])}"
+        return f"over budget at {fmt(rec['range'][0])}"
     text = ("≥ " if rec["censored"] == "above_range" else "") + fmt(rec["value"])
     return text + (" †" if rec["recovers"] else "")
 
@@ -312,8 +312,8 @@ def margin_table(result: dict) -> str:
     lines += ["", "A margin m is the largest lattice value (0.5 ms; ×0.05) whose rollout is "
               "within budget with every smaller coarse point also within budget; m + one step "
               "is not (the first crossing). † the error comes back within budget at a larger "
-              "value (not monotone). ≥: no crossing inside the searched range; <: out of "
-              "budget already at its low end."]
+              "value (not monotone). ≥: no crossing inside the searched range; over budget at: "
+              "out of budget already at the range's low end."]
     return "\n".join(lines) + "\n"
 
 

@@ -45,8 +45,9 @@ def test_sampling_consumer_uses_the_first_tick_at_or_after_arrival(delay, expect
 @pytest.mark.parametrize("delay_ms", [0.0, 1.0, 2.0, 2.5, 3.3, 7.75])
 def test_motor_switches_at_the_arrival_instant_inside_the_step(delay_ms):
     """A 1 N command step sent at t = 0 reaches the motors at Δ_η: η(t) = 1 - e^{-λ(t - Δ_η)}
-    exactly at every physics step, whatever the fraction of a step Δ_η is (the closed loop's
-    two reads and its switched response, as in `closed_loop.setup`/`physics_step`)."""
+    exactly at every physics step, whatever the fraction of a step Δ_η is (the reads and the
+    switched response of `closed_loop`, which carries the start command from the last step
+    instead of reading it again)."""
     lam, dt, n, r = 20.0, 1e-3, 40, 2          # λ_η, physics step, steps, steps per mixer tick
     d = jnp.asarray(delay_ms * 1e-3 / dt, F64)
     whole, frac = split_delay(d)
