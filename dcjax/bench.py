@@ -18,7 +18,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from dcjax import runner
 from dcjax.clock import SimConfig, loop_structure

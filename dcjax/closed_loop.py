@@ -18,8 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from dcjax.attitude import AttitudeCommand, attitude_control
-from dcjax.clock import (LoopStructure, SimConfig, capacities_for, check_delays,  # noqa: F401
-                         loop_structure, max_delay_ticks)
+from dcjax.clock import SimConfig, loop_structure, max_delay_ticks
 from dcjax.controllers import Controller
 from dcjax.delay import (arrival_ticks, delay_line_prefill, delay_line_push, delay_line_read,
                          split_delay)

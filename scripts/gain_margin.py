@@ -26,7 +26,7 @@ def main(argv=None):
     import numpy as np
 
     import dcjax
-    from dcjax.closed_loop import SimConfig, rollout_batch, stack
+    from dcjax import SimConfig, rollout_batch, stack
 
     factors = np.round(np.arange(0.5, 2.01, 0.1), 2)
     gains = ("kp", "kv", "ki", "kq", "k_omega", "ki_omega", "kd_omega")

@@ -16,7 +16,8 @@ import pytest
 import dcjax
 from dcjax.controllers import controller, known_compensation
 from dcjax.errors import DcjaxError
-from dcjax.closed_loop import SimConfig, rollout
+from dcjax.clock import SimConfig
+from dcjax.closed_loop import rollout
 from dcjax.sweep import load_sweep, parse_sweep, plan_chunks, run_sweep
 
 # The sweep builds its float32 inputs vectorised (e.g. Δ_f·scale in one array op), the single

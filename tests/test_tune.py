@@ -3,7 +3,6 @@
 import functools
 import os
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -79,7 +78,7 @@ def test_only_lead_times_matter():
                          "lead_eta": float(1 / a.comp_lambda_eta + a.comp_delta_eta)})
     assert float(b.comp_delta_f) == 0.0 and float(a.comp_delta_f) > 0
     from dcjax import figure_eight, simulate
-    from dcjax.closed_loop import SimConfig
+    from dcjax.clock import SimConfig
 
     cfg = SimConfig(duration=2.0, dtype="float64")
     path = figure_eight(dtype=jnp.float64)
