@@ -5,10 +5,12 @@ For every vehicle × controller × path it finds three margins: the largest Δ_f
 RMSE stays within a budget and it does not diverge. The search runs on a lattice of the
 resolution (0.5 ms, 0.05): a coarse scan of `coarse_points` lattice points finds the first
 point out of budget, then a batched bisection — every row advancing together, one compiled
-program per vehicle — narrows the bracket to one lattice step. So a reported margin m is within
-budget and m + one step is not (the first crossing). Error need not be monotone in delay
-(saturation can make a loop recover): a row whose later coarse points come back within budget
-is flagged `recovers`.
+program per vehicle — narrows the bracket to one lattice step, and a confirming pass flies the
+lattice points the bisection skipped between the last passing coarse point and the margin. So
+a reported margin m is within budget, every lattice point of its coarse interval below it is
+too, and m + one step is not (the first crossing). Error need not be monotone in delay
+(saturation can make a loop recover, and near a stability edge divergence comes and goes):
+a row whose later points come back within budget is flagged `recovers`.
 """
 
 from __future__ import annotations
@@ -81,7 +83,7 @@ def parse_margin(raw: dict, name: str = "margin", config_dir: str = ".") -> Marg
         raise DcjaxError(f"budget_cm must be > 0 cm, got {budget_cm:g}")
     compensators = check_choice("compensators", raw.get("compensators", "known"),
                                 ("known", "nominal"))
-    coarse = parse_int("coarse_points", raw.get("coarse_points", 17), minimum=3)
+    coarse = parse_int("coarse_points", raw.get("coarse_points", 33), minimum=3)
     ranges = raw.get("ranges", {})
     if not isinstance(ranges, dict):
         raise DcjaxError(f"[ranges] must be a table, got {ranges!r}")
@@ -220,6 +222,7 @@ def search_vehicle(spec: MarginSpec, vehicle: Vehicle, progress=None, devices=No
         else:
             good[k], bad[k] = pts[fails[0] - 1], pts[fails[0]]
             recovers[k] = bool(np.any(flags[fails[0]:]))
+    coarse_good = good.copy()
     # Bisection: rows whose bracket is wider than one step advance together.
     rounds = 0
     while True:
@@ -235,6 +238,16 @@ def search_vehicle(spec: MarginSpec, vehicle: Vehicle, progress=None, devices=No
             else:
                 bad[k] = i
         rounds += 1
+    # Confirm the first crossing: fly every lattice point between the last passing coarse
+    # point and the margin (the bisection skipped some); near a stability edge the error need
+    # not be monotone, and a failing point there moves the margin below it.
+    todo = [(k, i) for k in range(n) if censored[k] is None
+            for i in range(coarse_good[k] + 1, good[k])]
+    if todo:
+        m = fly([rows[k] for k, _ in todo], [value(rows[k], i) for k, i in todo])
+        for (k, i), inside in zip(todo, _within(spec, m)):
+            if not inside and i <= good[k]:
+                good[k], bad[k], recovers[k] = i - 1, i, True
     # The RMSE at the margin and one step above it (re-flown: the exact numbers reported).
     at = fly(rows, [value(r, max(good[k], 0)) for k, r in enumerate(rows)])
     above = fly(rows, [value(r, bad[k]) for k, r in enumerate(rows)])

@@ -10,7 +10,7 @@ _EPS = 1e-12
 
 # Small-vector algebra in one place, so its lowering is chosen (and measured) once. Plain
 # `@`/`jnp.dot` measured fastest under vmap on XLA's CPU backend (2x faster than unrolled
-# slice-and-add sums, 1.5x faster than jnp.sum reductions; see benchmarks/README.md).
+# slice-and-add sums, 1.5x faster than jnp.sum reductions; README "Performance").
 def dot(a, b):
     """a · b over the last axis."""
     return jnp.dot(a, b)

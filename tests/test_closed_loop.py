@@ -18,8 +18,8 @@ PATHS = {"circle": circle, "figure8": figure_eight}
 TRACKING_RMSE_BOUND = 0.25   # m
 # Hover from exactly on the reference: only round-off moves the vehicle.
 HOVER_BOUND = 1e-4           # m
-# A vmapped batch runs the same float32 program per element; XLA may fuse differently.
-BATCH_RTOL = 1e-5
+# A vmapped float64 batch against single rollouts: the same arithmetic, fused differently.
+BATCH_RTOL_F64 = 1e-10
 # float32 against float64 on the standard experiments (issue 6): error metrics agree to
 # 1e-3 relative + 0.1 mm absolute (measured: ~1e-5 relative).
 F32_F64_RTOL, F32_F64_ATOL = 1e-3, 1e-4
@@ -48,19 +48,24 @@ def test_every_controller_tracks_both_paths_at_nominal_delays(vname, pname):
 
 
 def test_vmap_equals_loop_of_single_rollouts():
-    veh = crazyflie()
+    """An identity check, so in float64 (float32 batched and single programs are fused
+    differently by XLA and differ by ~1e-5 relative, processor-dependent)."""
+    f64 = jnp.float64
+    veh = crazyflie(dtype=f64)
     items = []
     for i, cname in enumerate(CONTROLLER_NAMES):
-        v = crazyflie(position_delay=0.004 * (i + 1), mixer_delay=0.001 * i,
-                      motor_gain=15.0 + 5 * i)
-        traj = circle(radius=0.5 + 0.2 * i) if i % 2 else figure_eight(height=0.1 * i + 0.1)
-        items.append((v, controller(cname, veh), traj))
-    batch = rollout_batch(*[stack(list(col)) for col in zip(*items)], config=SHORT)
+        v = crazyflie(position_delay=0.004 * (i + 1), mixer_delay=0.001 * i + 0.0003,
+                      motor_gain=15.0 + 5 * i, dtype=f64)
+        traj = (circle(radius=0.5 + 0.2 * i, dtype=f64) if i % 2
+                else figure_eight(height=0.1 * i + 0.1, dtype=f64))
+        items.append((v, controller(cname, veh, dtype=f64), traj))
+    cfg = SimConfig(duration=4.0, dtype="float64")
+    batch = rollout_batch(*[stack(list(col)) for col in zip(*items)], config=cfg)
     single = jax.jit(rollout, static_argnames="config")
     for k, (v, c, t) in enumerate(items):
-        m = single(v, c, t, config=SHORT)
-        np.testing.assert_allclose(batch.rmse[k], m.rmse, rtol=BATCH_RTOL)
-        np.testing.assert_allclose(batch.max_err[k], m.max_err, rtol=BATCH_RTOL)
+        m = single(v, c, t, config=cfg)
+        np.testing.assert_allclose(batch.rmse[k], m.rmse, rtol=BATCH_RTOL_F64)
+        np.testing.assert_allclose(batch.max_err[k], m.max_err, rtol=BATCH_RTOL_F64)
 
 
 def test_new_delays_and_gains_do_not_recompile():
