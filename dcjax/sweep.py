@@ -31,6 +31,7 @@ from dcjax.errors import DcjaxError, check_choice, check_keys
 from dcjax.files import atomic_write, config_name, read_toml
 from dcjax.trajectory import Trajectory, peak_thrust_to_weight
 from dcjax.vehicle import Vehicle
+from dcjax.vehicle_file import vehicle_toml
 from dcjax.vocabulary import (SIM_KEYS, parse_controllers, parse_grid_axis, parse_int,
                               parse_paths, parse_range, parse_sim_config, parse_vehicles,
                               provenance)
@@ -266,8 +267,12 @@ def _chunk_path(out_dir, chunk: Chunk):
 
 
 def spec_fingerprint(spec: SweepSpec, chunks) -> str:
+    """What a resumed sweep must share with the run it finishes: the config, the chunking and
+    the vehicles' values (a vehicle file edited between runs is a different sweep)."""
     payload = json.dumps({"raw": spec.raw, "chunks": [dataclasses.astuple(c) for c in chunks],
-                          "config": dataclasses.asdict(spec.config)}, sort_keys=True, default=str)
+                          "config": dataclasses.asdict(spec.config),
+                          "vehicles": {k: vehicle_toml(v) for k, v in spec.vehicle_of.items()}},
+                         sort_keys=True, default=str)
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
