@@ -18,6 +18,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dcjax import runner
 from dcjax.clock import SimConfig, loop_structure
@@ -177,6 +178,48 @@ def bench_baselines(config, progress=print, vehicle=None):
     return out
 
 
+STEP_SIZES = (1e-3, 2e-3)
+
+
+def bench_step_sizes(batch, progress=print, vehicle=None, repeats=2):
+    """Rates users read, per physics step size (RK4): 10-s flights per second and simulated
+    seconds per second for Comb. DC at `batch`, beside rollout-steps/s; and how far each step
+    size moves the RMSE of the standard experiments (5 controllers × both presets × both paths,
+    10 s) from 1 ms RK4, in µm (max over the 20)."""
+    from dcjax.reproduce import TRAJECTORIES, TRAJECTORY_NAMES
+    from dcjax.vehicle import PRESETS
+
+    standard = []
+    for vname in ("intel_aero", "crazyflie"):
+        veh = PRESETS[vname]()
+        items = [(veh, controller(c, veh), TRAJECTORIES[p]()) for p in TRAJECTORY_NAMES
+                 for c in CONTROLLER_NAMES]
+        standard.append([stack(list(col)) for col in zip(*items)])
+    rmse = {}
+    out = []
+    for dt in STEP_SIZES:
+        cfg = SimConfig(duration=DURATION, dt=dt)
+        rmse[dt] = np.concatenate([runner.run_batch(*args, cfg).rmse for args in standard])
+        devices = _devices(batch)
+        fn, sharding = runner.rollout_program(cfg, False, devices)
+        args = jax.device_put(_inputs(batch, jnp.float32, "comb_dc", vehicle), sharding)
+        compiled = fn.lower(*args).compile()
+        times = _time(compiled, args, repeats)
+        wall = statistics.median(times)
+        steps = loop_structure(vehicle or crazyflie(), cfg).n_steps
+        diff = np.abs(rmse[dt] - rmse[STEP_SIZES[0]])
+        out.append({"integrator": "rk4", "dt_s": dt, "controller": "comb_dc", "batch": batch,
+                    "rollout_steps_per_s": batch * steps / wall,
+                    "flights_10s_per_s": batch / wall * (DURATION / 10.0),
+                    "simulated_s_per_s": batch * DURATION / wall,
+                    "max_rmse_change_um_vs_1ms": float(np.max(diff) * 1e6),
+                    "repeats": len(times)})
+        progress(f"  rk4 dt {dt * 1e3:g} ms: {out[-1]['flights_10s_per_s']:.0f} flights/s, "
+                 f"{out[-1]['simulated_s_per_s']:.3g} simulated s/s, max RMSE change "
+                 f"{out[-1]['max_rmse_change_um_vs_1ms']:.2f} µm")
+    return out
+
+
 def plot_rates(records, out_file):
     import matplotlib
 
@@ -227,6 +270,7 @@ def run_bench(quick: bool = False, out_file: str = "results/bench.json", progres
     else:
         compile_all = bench_compile_all(config, vehicle)
     progress(f"  compile, all five controllers in one forward program: {compile_all:.2f} s")
+    step_sizes = [] if quick else bench_step_sizes(4096, progress, vehicle)
     baselines = bench_baselines(config, progress, vehicle)
     best = {d: max((r["rollout_steps_per_s"] for r in records if r["mode"] == "forward"
                     and r["controller"] == "casc_pid" and r["dtype"] == d), default=None)
@@ -238,6 +282,7 @@ def run_bench(quick: bool = False, out_file: str = "results/bench.json", progres
         "provenance": provenance({"quick": quick, "vehicle": vehicle_label}, "bench"),
         "vehicle": vehicle_label, "trajectory": "figure8", "duration_s": DURATION, "dt_s": 1e-3,
         "quick": quick, "results": records, "compile_all_controllers_s": compile_all,
+        "step_sizes": step_sizes,
         "baselines": baselines, "speedup_over_baselines": speedups,
         "wall_s": time.perf_counter() - t_start,
     }
