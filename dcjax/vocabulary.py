@@ -28,13 +28,14 @@ import os
 import platform
 import subprocess
 
+import jax.numpy as jnp
 import numpy as np
 
 from dcjax.clock import SimConfig
 from dcjax.controllers import CONTROLLER_NAMES
 from dcjax.errors import DcjaxError, check_choice, check_keys, check_number, show
 from dcjax.trajectory import SPEC_PATHS, family_leaves
-from dcjax.vehicle import Vehicle
+from dcjax.vehicle import PRESETS, Vehicle
 from dcjax.vehicle_file import load_vehicle, preset_names
 
 FAMILIES = tuple(SPEC_PATHS)
@@ -46,14 +47,10 @@ TRAJECTORY_KEYS = {"circle": ("radius", "period", "altitude"),
 
 # ---- vehicles and controllers -----------------------------------------------------------------
 
-def parse_vehicle(where: str, entry, config_dir: str = ".", dtype=None) -> tuple[str, Vehicle]:
+def parse_vehicle(where: str, entry, config_dir: str = ".",
+                  dtype=jnp.float32) -> tuple[str, Vehicle]:
     """(label, Vehicle) of a vehicles entry: a preset name or a vehicle file (relative paths
     are taken from the config's folder). The label is the entry as written."""
-    import jax.numpy as jnp
-
-    from dcjax.vehicle import PRESETS
-
-    dtype = dtype or jnp.float32
     if not isinstance(entry, str) or not entry:
         raise DcjaxError(f"{where} must be a preset name {list(preset_names())} or a vehicle "
                          f"file path, got {show(entry)}")
