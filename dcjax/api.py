@@ -10,7 +10,7 @@ import numpy as np
 from dcjax.controllers import Controller
 from dcjax.errors import DcjaxError
 from dcjax import runner
-from dcjax.clock import SimConfig, check_delays, loop_structure
+from dcjax.clock import SimConfig, check_delays
 from dcjax.closed_loop import Metrics, Trace, rollout, rollout_trace
 from dcjax.trajectory import Trajectory, peak_thrust_to_weight
 from dcjax.validation import validate_controller, validate_trajectory, validate_vehicle
@@ -58,8 +58,7 @@ def _validate(vehicle, ctrl, traj, config):
     validate_vehicle(vehicle)
     validate_controller(ctrl)
     validate_trajectory(traj)
-    loop_structure(vehicle, config)
-    check_delays(vehicle, config)
+    check_delays(vehicle, config)          # also refuses loop rates that are not whole ticks
 
 
 def simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory,
@@ -91,6 +90,5 @@ def rollout_batch(vehicles: Vehicle, ctrls: Controller, trajs: Trajectory,
     validate_vehicle(vehicles)
     validate_controller(ctrls)
     validate_trajectory(trajs)
-    loop_structure(vehicles, config)
     return runner.run_batch(vehicles, ctrls, trajs, config, devices=devices,
                             chunk_size=chunk_size)

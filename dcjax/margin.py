@@ -25,7 +25,7 @@ import jax
 import numpy as np
 
 from dcjax import runner
-from dcjax.clock import SimConfig, capacities_for, check_delays
+from dcjax.clock import SimConfig, capacities_for_all, check_delays
 from dcjax.closed_loop import stack
 from dcjax.controllers import CONTROLLER_LABELS, controller, known_compensation
 from dcjax.errors import DcjaxError, check_choice, check_keys, check_number
@@ -139,8 +139,7 @@ def vehicle_config(spec: MarginSpec, vehicle: Vehicle) -> SimConfig:
             raise DcjaxError(f"the search range for {vehicle.name} reaches beyond the ring "
                              f"buffers: {exc}") from None
         return spec.config
-    return capacities_for(vehicle, spec.config, float(np.max(tops.position_delay)),
-                          float(np.max(tops.mixer_delay)))
+    return capacities_for_all(tops, spec.config)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,7 +181,9 @@ def _within(spec, metrics):
 
 
 def search_vehicle(spec: MarginSpec, vehicle: Vehicle, progress=None, devices=None) -> list:
-    """All margins of one vehicle: coarse scan, then batched bisection. Returns records."""
+    """All margins of one vehicle: coarse scan, batched bisection, confirming pass. Returns
+    records; the RMSE reported at the margin and at the crossing are those of the rollouts
+    the search flew there."""
     config = vehicle_config(spec, vehicle)
     rows = [Row(c, p, k) for k in spec.kinds for c in spec.controllers
             for p in range(len(spec.paths))]
@@ -197,6 +198,15 @@ def search_vehicle(spec: MarginSpec, vehicle: Vehicle, progress=None, devices=No
         low, step, _ = spec.lattices[row.kind]
         return low + step * i
 
+    rmse_at = [{} for _ in rows]          # row → {lattice index: RMSE}, every point flown
+
+    def fly_points(points):
+        """Fly (row, lattice index) pairs; record their RMSE; return which are in budget."""
+        m = fly([rows[k] for k, _ in points], [value(rows[k], i) for k, i in points])
+        for (k, i), r in zip(points, m.rmse):
+            rmse_at[k][i] = float(r)
+        return _within(spec, m)
+
     nominal_rows = [Row(c, p, "") for c in spec.controllers for p in range(len(spec.paths))]
     nominal = fly(nominal_rows, [0.0] * len(nominal_rows))
     coarse_idx = {k: np.unique(np.round(np.linspace(0, spec.lattices[k][2],
@@ -206,9 +216,8 @@ def search_vehicle(spec: MarginSpec, vehicle: Vehicle, progress=None, devices=No
     width = max(len(v) for v in coarse_idx.values())
     ok = np.ones((n, width), bool)
     for j in range(width):
-        idx = [coarse_idx[r.kind][min(j, len(coarse_idx[r.kind]) - 1)] for r in rows]
-        m = fly(rows, [value(r, i) for r, i in zip(rows, idx)])
-        ok[:, j] = _within(spec, m)
+        ok[:, j] = fly_points([(k, coarse_idx[r.kind][min(j, len(coarse_idx[r.kind]) - 1)])
+                               for k, r in enumerate(rows)])
     good, bad, recovers, censored = np.zeros(n, int), np.zeros(n, int), np.zeros(n, bool), \
         [None] * n
     for k, r in enumerate(rows):
@@ -230,9 +239,7 @@ def search_vehicle(spec: MarginSpec, vehicle: Vehicle, progress=None, devices=No
         if not open_rows:
             break
         mids = [(good[k] + bad[k]) // 2 for k in open_rows]
-        m = fly([rows[k] for k in open_rows], [value(rows[k], i) for k, i in
-                                               zip(open_rows, mids)])
-        for k, i, inside in zip(open_rows, mids, _within(spec, m)):
+        for k, i, inside in zip(open_rows, mids, fly_points(list(zip(open_rows, mids)))):
             if inside:
                 good[k] = i
             else:
@@ -244,13 +251,9 @@ def search_vehicle(spec: MarginSpec, vehicle: Vehicle, progress=None, devices=No
     todo = [(k, i) for k in range(n) if censored[k] is None
             for i in range(coarse_good[k] + 1, good[k])]
     if todo:
-        m = fly([rows[k] for k, _ in todo], [value(rows[k], i) for k, i in todo])
-        for (k, i), inside in zip(todo, _within(spec, m)):
+        for (k, i), inside in zip(todo, fly_points(todo)):
             if not inside and i <= good[k]:
                 good[k], bad[k], recovers[k] = i - 1, i, True
-    # The RMSE at the margin and one step above it (re-flown: the exact numbers reported).
-    at = fly(rows, [value(r, max(good[k], 0)) for k, r in enumerate(rows)])
-    above = fly(rows, [value(r, bad[k]) for k, r in enumerate(rows)])
     nom_of = {(r.controller, r.path): k for k, r in enumerate(nominal_rows)}
     records = []
     for k, r in enumerate(rows):
@@ -262,8 +265,10 @@ def search_vehicle(spec: MarginSpec, vehicle: Vehicle, progress=None, devices=No
             "value": None if censored[k] == "below_range" else value(r, good[k]),
             "first_crossing": None if censored[k] == "above_range" else value(r, bad[k]),
             "censored": censored[k], "recovers": bool(recovers[k]),
-            "rmse_at_margin_m": None if censored[k] == "below_range" else float(at.rmse[k]),
-            "rmse_at_crossing_m": None if censored[k] == "above_range" else float(above.rmse[k]),
+            "rmse_at_margin_m": (None if censored[k] == "below_range"
+                                 else rmse_at[k][good[k]]),
+            "rmse_at_crossing_m": (None if censored[k] == "above_range"
+                                   else rmse_at[k][bad[k]]),
             "nominal_value": (1.0 if r.kind == "delay_scale" else float(getattr(vehicle, r.kind))),
             "nominal_rmse_m": float(nominal.rmse[nk]),
             "nominal_diverged": bool(nominal.diverged[nk]),

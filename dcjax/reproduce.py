@@ -35,13 +35,18 @@ def _saturated_fraction(u, eta_max):
     return np.mean(at_limit, axis=(-2, -1))
 
 
+def preset_vehicles() -> dict:
+    """The chapter's two vehicles, {name: Vehicle}: what every step flies by default."""
+    return {v: PRESETS[v]() for v in VEHICLE_NAMES}
+
+
 def label_of(vname: str) -> str:
     return VEHICLE_LABELS.get(vname, vname)
 
 
 def run_nominal(config: SimConfig, progress=print, vehicles=None):
     """All nominal rollouts with traces. Returns (records, traces[(vehicle, path, ctrl)])."""
-    vehicles = vehicles or {v: PRESETS[v]() for v in VEHICLE_NAMES}
+    vehicles = vehicles or preset_vehicles()
     records, traces = [], {}
     for vname, veh in vehicles.items():
         pairs = [(p, c) for p in TRAJECTORY_NAMES for c in CONTROLLER_NAMES]
@@ -65,7 +70,7 @@ def run_nominal(config: SimConfig, progress=print, vehicles=None):
 def run_delay_scales(config: SimConfig, scales=DEFAULT_DELAY_SCALES, progress=print,
                      vehicles=None):
     """Claim 5: scale every delay-like quantity; the compensators know the scaled values."""
-    vehicles = vehicles or {v: PRESETS[v]() for v in VEHICLE_NAMES}
+    vehicles = vehicles or preset_vehicles()
     out = []
     for vname, base in vehicles.items():
         top = scale_delays(base, max(scales))
@@ -334,7 +339,7 @@ def reproduce(out_dir="results/reproduce", config: SimConfig = SimConfig(),
     """
     os.makedirs(out_dir, exist_ok=True)
     t0 = time.perf_counter()
-    vehicles = vehicles or {v: PRESETS[v]() for v in VEHICLE_NAMES}
+    vehicles = vehicles or preset_vehicles()
     progress(f"nominal experiment (5 controllers × {len(vehicles)} vehicles × 2 paths):")
     records, traces = run_nominal(config, progress, vehicles)
     progress(f"delay-scale study (×{', ×'.join(f'{s:g}' for s in delay_scales)}):")

@@ -54,15 +54,14 @@ def parse_vehicle(where: str, entry, config_dir: str = ".",
     if not isinstance(entry, str) or not entry:
         raise DcjaxError(f"{where} must be a preset name {list(preset_names())} or a vehicle "
                          f"file path, got {show(entry)}")
-    if entry in PRESETS:
-        return entry, PRESETS[entry](dtype=dtype)
-    path = entry if os.path.isabs(entry) else os.path.join(config_dir, entry)
-    if os.path.isfile(path):
-        return entry, load_vehicle(path, dtype=dtype)
-    if entry.endswith(".toml"):
-        raise DcjaxError(f"{where}: vehicle file {path!r} does not exist")
-    check_choice(where, entry, preset_names())      # raises, with the closest preset name
-    raise AssertionError("unreachable")
+    if entry not in PRESETS:
+        path = entry if os.path.isabs(entry) else os.path.join(config_dir, entry)
+        if os.path.isfile(path):
+            return entry, load_vehicle(path, dtype=dtype)
+        if entry.endswith(".toml"):
+            raise DcjaxError(f"{where}: vehicle file {path!r} does not exist")
+        check_choice(where, entry, preset_names())      # refuses, naming the closest preset
+    return entry, PRESETS[entry](dtype=dtype)
 
 
 def parse_vehicles(where: str, value, config_dir: str = ".") -> dict[str, Vehicle]:
