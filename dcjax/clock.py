@@ -24,13 +24,13 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
+from dcjax.dynamics import INTEGRATORS
 from dcjax.errors import (DcjaxError, check_choice, check_positive, check_scalar,
                           check_whole_multiple)
 
 # A delay within this many ticks of a whole number of ticks is that whole number: float32
 # holds Δ/T to ~1e-7 relative, so 2 ms / 1 ms may come out as 1.9999999 or 2.0000002.
 TICK_TOL = 1e-4
-INTEGRATOR_NAMES = ("rk4", "semi_implicit_euler")
 DELAY_READS = ("exact", "interpolate")
 
 
@@ -72,7 +72,7 @@ class SimConfig:
             object.__setattr__(self, name, check_scalar(name, getattr(self, name)))
         check_positive("duration", self.duration, "s")
         check_positive("dt", self.dt, "s")
-        check_choice("integrator", self.integrator, INTEGRATOR_NAMES)
+        check_choice("integrator", self.integrator, INTEGRATORS)
         check_choice("dtype", self.dtype, ("float32", "float64"))
         check_choice("delay_read", self.delay_read, DELAY_READS)
         for name in ("position_delay_capacity", "mixer_delay_capacity"):
@@ -169,12 +169,6 @@ def delay_lines(vehicle, config: SimConfig) -> tuple[DelayLine, DelayLine]:
                       loops.attitudes_per_position, "attitude ticks"),
             DelayLine("mixer_delay", "mixer_delay_capacity", config.dt, loops.steps_per_mixer,
                       "physics steps"))
-
-
-def longest_delay(vehicle, config: SimConfig, name: str) -> float:
-    """The longest value of delay `name` (s) that the config's ring buffer holds."""
-    line = next(d for d in delay_lines(vehicle, config) if d.name == name)
-    return max_delay_ticks(getattr(config, line.capacity_field), line.ticks_per_slot) * line.tick
 
 
 def check_delays(vehicle, config: SimConfig) -> None:

@@ -203,13 +203,13 @@ def build_batch(spec: SweepSpec, vname: str, rows: np.ndarray):
     base = jax.tree.map(lambda x: np.asarray(x, dtype), spec.vehicle_of[vname])
     scale = pts.get("delay_scale", np.ones(n))
     plant = {
-        "mass": np.full(n, float(base.mass)),
         "position_delay": pts.get("position_delay", np.full(n, float(base.position_delay))) * scale,
         "mixer_delay": pts.get("mixer_delay", np.full(n, float(base.mixer_delay))) * scale,
         "motor_gain": pts.get("motor_gain", np.full(n, float(base.motor_gain))) / scale,
     }
     vehicles = jax.tree.map(lambda x: np.broadcast_to(np.asarray(x), (n,) + np.shape(x)), base)
-    vehicles = dataclasses.replace(vehicles, **{k: v for k, v in plant.items() if k != "mass"})
+    vehicles = dataclasses.replace(vehicles, **plant)
+    plant["mass"] = vehicles.mass           # not swept, but a vehicle file's rows must say it
 
     nominal = [controller(c, base, dtype=dtype) for c in spec.controllers]
     ctrls = jax.tree.map(lambda *xs: np.stack(xs)[ctrl_idx], *nominal)
