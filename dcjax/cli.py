@@ -1,4 +1,4 @@
-"""The `dcjax` command line: reproduce, sweep, tune, margin, vehicle, bench.
+"""The `dcjax` command line: reproduce, sweep, tune, margin, identify, vehicle, bench.
 
 This module (with the test configuration) is the only place that changes global JAX config: it
 creates one CPU device per core (so sharded sweeps use every core) and turns on JAX's persistent
@@ -124,6 +124,17 @@ def _cmd_margin(args) -> int:
     return 0
 
 
+def _cmd_identify(args) -> int:
+    import jax
+
+    from dcjax.identify import run_identify_file
+
+    jax.config.update("jax_enable_x64", True)   # identification runs in float64
+    run_identify_file(args.config, out_dir=args.out, evaluate_plant=args.evaluate,
+                      progress=not args.no_progress)
+    return 0
+
+
 def _cmd_vehicle(args) -> int:
     from dcjax.vehicle_file import vehicle_toml
     from dcjax.vocabulary import parse_vehicle
@@ -208,6 +219,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", default=None, metavar="NAME|FILE",
                    help="preset or vehicle file to fly (default: crazyflie)")
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("identify", help="identify Δ_η, λ_η and the thrust scale from flight logs",
+                       description="Fit the simulator's delay line, motor lag, X-quad allocation "
+                                   "and rotational dynamics to logged motor commands, gyro and "
+                                   "accelerometer (multiple shooting; docs/model.md §8). Writes "
+                                   "identify.json, plant.toml and three plots.")
+    p.add_argument("config", help="identify config (TOML); see README 'Your vehicle'")
+    p.add_argument("--out", default=None, help="output folder (default: results/<config name>)")
+    p.add_argument("--evaluate", default=None, metavar="PLANT.toml",
+                   help="score this vehicle file on the config's logs instead of fitting")
+    p.add_argument("--no-progress", action="store_true", help="no progress lines")
+    p.set_defaults(func=_cmd_identify)
 
     p = sub.add_parser("vehicle", help="print or check a vehicle file",
                        description="Vehicle files are TOML with make_vehicle's keywords (SI), "

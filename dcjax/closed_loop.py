@@ -56,19 +56,23 @@ jax.tree_util.register_dataclass(
 @dataclasses.dataclass(frozen=True)
 class Trace:
     """A single rollout sampled after every physics step: t (N,), pos, pos_d, vel (N, 3),
-    quat (N, 4), eta (N, 4) rotor thrusts, u (N, 4) delayed rotor commands."""
+    quat (N, 4), omega_b (N, 3) body rates, eta (N, 4) rotor thrusts, u (N, 4) delayed rotor
+    commands, command (N, 4) the mixer's output (before Δ_η, what a flight log records)."""
 
     t: jax.Array
     pos: jax.Array
     pos_d: jax.Array
     vel: jax.Array
     quat: jax.Array
+    omega_b: jax.Array
     eta: jax.Array
     u: jax.Array
+    command: jax.Array
 
 
 jax.tree_util.register_dataclass(
-    Trace, data_fields=["t", "pos", "pos_d", "vel", "quat", "eta", "u"], meta_fields=[]
+    Trace, data_fields=["t", "pos", "pos_d", "vel", "quat", "omega_b", "eta", "u", "command"],
+    meta_fields=[]
 )
 
 
@@ -220,7 +224,7 @@ def setup(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfi
 
 
 def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfig,
-              record: bool):
+              record: bool, excitation=None):
     (vehicle, ctrl, traj), carry, consts = setup(vehicle, ctrl, traj, config)
     dtype = config.jnp_dtype
     loops = loop_structure(vehicle, config)
@@ -235,6 +239,9 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
         u_start = c.motor_command
         u_delayed = delay_line_read(c.motor_line, c.step, consts.delay_eta,
                                     loops.steps_per_mixer)
+        # the mixer's command held over this step, before Δ_η (recorded only)
+        sent = (delay_line_read(c.motor_line, c.step, (0, jnp.zeros((), dtype)),
+                                loops.steps_per_mixer) if record else None)
 
         def wrench_at(stage):
             eta = switched_motor_response(c.eta, u_start, u_delayed, decays[stage])
@@ -253,8 +260,11 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
                                 sum_sq=c.sum_sq + sq,
                                 max_sq=jnp.maximum(c.max_sq, sq), diverged_at=diverged_at,
                                 step=step)
-        out = (Trace(t=t, pos=body.pos, pos_d=p_d, vel=body.vel, quat=body.quat, eta=eta,
-                     u=u_delayed) if record else None)
+        if record:
+            out = Trace(t=t, pos=body.pos, pos_d=p_d, vel=body.vel, quat=body.quat,
+                        omega_b=body.omega_b, eta=eta, u=u_delayed, command=sent)
+        else:
+            out = None
         return c, out
 
     def mixer_tick(c: Carry, _):
@@ -262,6 +272,8 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
                                           dt_mix)
         u, mixer_state = mix(ctrl, c.command, c.body.quat, torque, alloc_inv, eta_max,
                              c.mixer_state, dt_mix)
+        if excitation is not None:
+            u = jnp.clip(u + excitation[c.step // loops.steps_per_mixer], 0.0, eta_max)
         line = delay_line_push(c.motor_line, c.step // loops.steps_per_mixer, u)
         c = dataclasses.replace(c, motor_line=line, rate_state=rate_state, mixer_state=mixer_state)
         return jax.lax.scan(physics_step, c, length=loops.steps_per_mixer,
@@ -307,9 +319,13 @@ def rollout(vehicle: Vehicle, ctrl: Controller, traj: Trajectory,
 
 
 def rollout_trace(vehicle: Vehicle, ctrl: Controller, traj: Trajectory,
-                  config: SimConfig = SimConfig()) -> tuple[Metrics, Trace]:
-    """Like `rollout`, also returning the trace sampled after every physics step."""
-    return _simulate(vehicle, ctrl, traj, config, record=True)
+                  config: SimConfig = SimConfig(), excitation=None) -> tuple[Metrics, Trace]:
+    """Like `rollout`, also returning the trace sampled after every physics step.
+
+    excitation: optional (mixer ticks, 4) rotor thrusts (N) added to the mixer's output before
+    its clip, as a system-identification flight injects a test signal (`dcjax.synthetic`).
+    """
+    return _simulate(vehicle, ctrl, traj, config, record=True, excitation=excitation)
 
 
 def stack(items):

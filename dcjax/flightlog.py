@@ -116,11 +116,35 @@ def longest_run(mask) -> tuple[int, int]:
     return best
 
 
+def _kept_rows(path, t, start, stop):
+    """Rows with start <= t - t[0] <= stop (all rows when both are None)."""
+    keep = np.ones(t.shape, bool)
+    if start is None and stop is None:
+        return keep
+    if not np.isfinite(t[0]):
+        raise DcjaxError(f"flight log {path!r}: the first row's time is not a number, so "
+                         f"start/stop cannot be applied")
+    rel = t - t[0]
+    if start is not None:
+        keep &= rel >= start
+    if stop is not None:
+        keep &= rel <= stop
+    if keep.sum() < 2:
+        raise DcjaxError(f"flight log {path!r}: start = {start}, stop = {stop} keep "
+                         f"{int(keep.sum())} row(s); the log spans {np.nanmax(rel):.3f} s")
+    return keep
+
+
 def load_log(path: str, fmt: str = "nanobench", columns: dict | None = None,
-             acc_unit: str | None = None) -> FlightLog:
+             acc_unit: str | None = None, start: float | None = None,
+             stop: float | None = None) -> FlightLog:
     """Read and validate a flight log. Raises DcjaxError naming the file, column and rows for
     missing columns, non-numbers, NaNs, time that does not increase, values out of a plausible
-    range (wrong units), a quaternion that is not unit, and a log with no flight segment."""
+    range (wrong units), a quaternion that is not unit, and a log with no flight segment.
+
+    start, stop: keep only the rows with start <= t - t_first <= stop (s), e.g. to cut off a
+    corrupted tail; the checks then apply to the rows kept. Row numbers stay the file's.
+    """
     if columns is None:
         if fmt not in FORMATS:
             raise DcjaxError(f"format must be one of {sorted(FORMATS)} or a [columns] table, "
@@ -137,20 +161,25 @@ def load_log(path: str, fmt: str = "nanobench", columns: dict | None = None,
         raise DcjaxError(f"flight log {path!r} lacks column(s) {missing}")
     if not body:
         raise DcjaxError(f"flight log {path!r} has a header but no rows")
-    data = {}
+    data = {key: np.stack([_column(path, header, body, c) for c in cols], axis=-1)
+            for key, cols in wanted.items()}
+    keep = _kept_rows(path, data["t"][:, 0], start, stop)
     for key, cols in wanted.items():
-        arr = np.stack([_column(path, header, body, c) for c in cols], axis=-1)
+        arr = data[key]
         for j, c in enumerate(cols):
-            bad = ~np.isfinite(arr[:, j])
+            bad = ~np.isfinite(arr[:, j]) & keep
             if np.any(bad):
                 raise DcjaxError(f"flight log {path!r}: column {c!r} is empty or NaN at "
                                  f"{_rows(bad)}")
         data[key] = arr
+    first_row = int(np.argmax(keep))
+    data = {key: arr[keep] for key, arr in data.items()}
+    _rows_from = lambda mask: _rows(np.concatenate([np.zeros(first_row, bool), mask]))  # noqa: E731
     t = data["t"][:, 0]
     step = np.diff(t)
     if np.any(step <= 0):
         raise DcjaxError(f"flight log {path!r}: column {wanted['t'][0]!r} must increase "
-                         f"strictly; it does not at {_rows(np.append(step <= 0, False))}")
+                         f"strictly; it does not at {_rows_from(np.append(step <= 0, False))}")
     data["acc"] = data["acc"] * ACC_UNITS[acc_unit]
     for key, (low, high, unit) in LIMITS.items():
         arr = data[key].reshape(len(t), -1)
@@ -158,13 +187,13 @@ def load_log(path: str, fmt: str = "nanobench", columns: dict | None = None,
             out = (arr[:, j] < low) | (arr[:, j] > high)
             if np.any(out):
                 raise DcjaxError(f"flight log {path!r}: column {c!r} is outside [{low:g}, "
-                                 f"{high:g}] {unit} at {_rows(out)} (values "
+                                 f"{high:g}] {unit} at {_rows_from(out)} (values "
                                  f"{arr[out, j][:3].tolist()}): check its units")
     norm = np.linalg.norm(data["quat"], axis=1)
     off = np.abs(norm - 1.0) > QUAT_NORM_TOL
     if np.any(off):
         raise DcjaxError(f"flight log {path!r}: quaternion {list(wanted['quat'])} is not unit at "
-                         f"{_rows(off)} (norm {norm[off][:3].tolist()})")
+                         f"{_rows_from(off)} (norm {norm[off][:3].tolist()})")
     flight = longest_run(np.all(data["motors"] > 0, axis=1))
     if flight[1] - flight[0] < 2:
         raise DcjaxError(f"flight log {path!r} has no flight segment: no two consecutive rows "

@@ -1,0 +1,587 @@
+"""`dcjax identify`: a vehicle's actuation delay, motor lag and thrust scale from its flight logs.
+
+The model is `dcjax.sysid` (docs/model.md §8). The fit:
+1. the loss over a (mixer_delay × motor time constant) grid, in one batched call, at the
+   thrust scale that matches the mean accelerometer (closed form);
+2. Adam (optax) from the grid's best point, with reverse- or forward-mode gradients, on all
+   training logs jointly;
+3. the same fit on every log alone, vmapped over logs, for the per-log estimates and their
+   spread (the `uncertainty`).
+Outputs: identify.json, plant.toml (the base vehicle with the identified values) and three
+plots. `--evaluate PLANT.toml` scores a vehicle on the config's logs without fitting.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from dcjax import sysid
+from dcjax.errors import DcjaxError, check_keys, check_number, show
+from dcjax.files import atomic_write, config_name, read_toml
+from dcjax.flightlog import FORMATS, load_log
+from dcjax.vehicle import GRAVITY, Vehicle, make_vehicle
+from dcjax.vehicle_file import vehicle_toml
+from dcjax.vocabulary import parse_grid_axis, parse_int, parse_vehicle, provenance
+
+FREE = ("mixer_delay", "motor_gain", "thrust_scale", "inertia")
+# θ layout: the unconstrained coordinates each free parameter is optimised in.
+WIDTH = {"mixer_delay": 1, "motor_gain": 1, "thrust_scale": 1, "inertia": 3}
+DELAY_UNIT = 0.01          # s: mixer_delay = θ · 10 ms
+TAU_UNIT = 0.05            # s: 1/λ_η = 50 ms · e^θ
+MODES = ("reverse", "forward")
+GRID_BATCH = 8             # grid points evaluated together (memory ∝ this × the logs' length)
+TOP_KEYS = {"name", "vehicle", "format", "columns", "acc_unit", "motor_order", "free", "logs",
+            "model", "fit"}
+MODEL_KEYS = {"window", "stride", "dt", "min_altitude", "skip", "command_map", "vbat_ref",
+              "max_delay"}
+FIT_KEYS = {"steps", "learning_rate", "mode", "grid"}
+NOTES = [
+    "Sampling: NanoBench logs are 100 Hz rows aligned from onboard streams received at ~76-90 Hz "
+    "(see each file's metadata row_counts), interpolated onto the Vicon clock. The 500 Hz mixer "
+    "command is seen only through these samples, so its content above ~40 Hz is aliased into "
+    "the band; the fit resolves a delay only through the phase of the 1-15 Hz response, and a "
+    "synthetic 100 Hz log of dcjax's own Comb. DC closed loop leaves a residual NRMSE of ~0.3 "
+    "at the true plant for this reason alone (tests/test_identify.py).",
+    "Windows: each prediction is re-initialised from the measured rates every window (default "
+    "50 ms). Longer windows accumulate the aliased command into a drift; at 200 ms the true "
+    "plant was no longer the loss minimum on synthetic 100 Hz logs.",
+    "Filters: the Crazyflie firmware low-passes the gyro (2nd-order, 80 Hz cut-off: ~2.8 ms group "
+    "delay) and the accelerometer (30 Hz: ~7.5 ms) before logging. The model does not, so the "
+    "identified mixer_delay is the apparent dead time: actuation delay plus the gyro filter's "
+    "delay plus any misalignment between the motor and IMU log streams.",
+    "Thrust scale: relative to the base vehicle's mass (acc_z = T/m), so it also absorbs a mass "
+    "error; thrust_to_weight in plant.toml is 4·scale·f(full command)/(m|g|) at vbat_ref.",
+    "Bias: a constant angular-acceleration bias per log and axis (centre-of-mass offset, rotor "
+    "mismatch) is profiled out in closed form, not reported as a parameter.",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class LogEntry:
+    path: str
+    start: float | None = None
+    stop: float | None = None
+
+    @property
+    def label(self) -> str:
+        return os.path.splitext(os.path.basename(self.path))[0]
+
+
+@dataclasses.dataclass(frozen=True)
+class IdentifySpec:
+    name: str
+    vehicle_label: str
+    vehicle: Vehicle
+    fmt: str
+    columns: dict | None
+    acc_unit: str | None
+    motor_order: tuple
+    free: tuple
+    train: tuple
+    test: tuple
+    windows: sysid.WindowSpec
+    cmap: sysid.CommandMap
+    command_map: str
+    max_delay: float
+    steps: int
+    learning_rate: float
+    mode: str
+    grid_delay: np.ndarray
+    grid_tau: np.ndarray
+    raw: dict
+
+
+def _log_entries(where: str, value, config_dir: str) -> tuple:
+    if not isinstance(value, list):
+        raise DcjaxError(f"{where} must be a list of log paths or {{path, start, stop}} tables, "
+                         f"got {show(value)}")
+    out = []
+    for i, entry in enumerate(value):
+        w = f"{where}[{i}]"
+        if isinstance(entry, str):
+            entry = {"path": entry}
+        if not isinstance(entry, dict) or "path" not in entry:
+            raise DcjaxError(f"{w} must be a path or a table {{path, start, stop}}, got {show(entry)}")
+        check_keys(w, entry, {"path", "start", "stop"})
+        path = entry["path"]
+        if not isinstance(path, str):
+            raise DcjaxError(f"{w}.path must be a string, got {show(path)}")
+        path = path if os.path.isabs(path) else os.path.normpath(os.path.join(config_dir, path))
+        bounds = {k: check_number(f"{w}.{k}", entry[k]) for k in ("start", "stop") if k in entry}
+        out.append(LogEntry(path, **bounds))
+    return tuple(out)
+
+
+def parse_identify(raw: dict, name: str = "identify", config_dir: str = ".") -> IdentifySpec:
+    """An identify config (the shared vocabulary plus [logs], [model], [fit]); DcjaxError on
+    anything unknown or out of range, naming the key and the value."""
+    check_keys("identify config", raw, TOP_KEYS)
+    label, vehicle = parse_vehicle("vehicle", raw.get("vehicle", "crazyflie"), config_dir,
+                                   dtype=jnp.float64)
+    columns = raw.get("columns")
+    fmt = raw.get("format", "nanobench" if columns is None else "columns")
+    if columns is None and fmt not in FORMATS:
+        raise DcjaxError(f"format must be one of {sorted(FORMATS)} (or give a [columns] table), "
+                         f"got {show(fmt)}")
+    if columns is not None and not isinstance(columns, dict):
+        raise DcjaxError(f"[columns] must be a table of model key → column name(s), got {show(columns)}")
+    order = raw.get("motor_order", list(sysid.NANOBENCH_MOTOR_ORDER))
+    if not isinstance(order, list) or sorted(order) != [1, 2, 3, 4]:
+        raise DcjaxError(f"motor_order must list the log's motor columns 1-4 in dcjax rotor order "
+                         f"(front-left, back-left, back-right, front-right), got {show(order)}")
+    free = raw.get("free", ["mixer_delay", "motor_gain", "thrust_scale"])
+    if not isinstance(free, list) or not free or any(f not in FREE for f in free) \
+            or len(set(free)) != len(free):
+        raise DcjaxError(f"free must be a non-empty list of distinct names from {list(FREE)}, "
+                         f"got {show(free)}")
+    logs = raw.get("logs")
+    if not isinstance(logs, dict) or "train" not in logs:
+        raise DcjaxError("identify config needs a [logs] table with train = [...] (and "
+                         "optionally test = [...])")
+    check_keys("[logs]", logs, {"train", "test"})
+    train = _log_entries("logs.train", logs["train"], config_dir)
+    test = _log_entries("logs.test", logs.get("test", []), config_dir)
+    if not train:
+        raise DcjaxError("logs.train is empty: the fit needs at least one log")
+    model = raw.get("model", {})
+    check_keys("[model]", model, MODEL_KEYS)
+    num = lambda table, key, default, where: (check_number(f"{where}.{key}", table[key],  # noqa: E731
+                                                           positive=True)
+                                              if key in table else default)
+    windows = sysid.WindowSpec(window=num(model, "window", 0.05, "model"),
+                               stride=num(model, "stride", 0.05, "model"),
+                               dt=num(model, "dt", 1e-3, "model"),
+                               min_altitude=num(model, "min_altitude", 0.2, "model"),
+                               skip=check_number("model.skip", model.get("skip", 1.0)))
+    if windows.window < 2 * windows.dt:
+        raise DcjaxError(f"model.window ({windows.window:g} s) must span at least two physics "
+                         f"steps (dt = {windows.dt:g} s)")
+    cmap_name = model.get("command_map", "forster2015")
+    if cmap_name not in sysid.COMMAND_MAPS:
+        raise DcjaxError(f"model.command_map must be one of {sorted(sysid.COMMAND_MAPS)}, got "
+                         f"{show(cmap_name)}")
+    vbat_ref = model.get("vbat_ref", sysid.DEFAULT_VBAT_REF)
+    if vbat_ref is not False:
+        vbat_ref = check_number("model.vbat_ref", vbat_ref, positive=True)
+    entry = sysid.COMMAND_MAPS[cmap_name]
+    cmap = sysid.CommandMap(entry["coefficients"], vbat_ref or None, entry["full_scale"])
+    max_delay = num(model, "max_delay", 0.05, "model")
+    fit = raw.get("fit", {})
+    check_keys("[fit]", fit, FIT_KEYS)
+    mode = fit.get("mode", "reverse")
+    if mode not in MODES:
+        raise DcjaxError(f"fit.mode must be one of {list(MODES)}, got {show(mode)}")
+    grid = fit.get("grid", {})
+    check_keys("fit.grid", grid, {"mixer_delay", "motor_time_constant"})
+    grid_delay = parse_grid_axis("fit.grid.mixer_delay", grid.get(
+        "mixer_delay", {"start": 0.0, "stop": 0.04, "num": 21}))
+    grid_tau = parse_grid_axis("fit.grid.motor_time_constant", grid.get(
+        "motor_time_constant", {"start": 0.01, "stop": 0.2, "num": 16, "log": True}))
+    if np.any(grid_delay < 0) or np.any(grid_delay > max_delay):
+        raise DcjaxError(f"fit.grid.mixer_delay must lie in [0, model.max_delay = {max_delay:g}] s")
+    if np.any(grid_tau <= 0):
+        raise DcjaxError("fit.grid.motor_time_constant must be > 0 s")
+    return IdentifySpec(
+        name=raw.get("name", name), vehicle_label=label, vehicle=vehicle, fmt=fmt,
+        columns=columns, acc_unit=raw.get("acc_unit"), motor_order=tuple(order), free=tuple(free),
+        train=train, test=test, windows=windows, cmap=cmap, command_map=cmap_name,
+        max_delay=max_delay, steps=parse_int("fit.steps", fit.get("steps", 300), minimum=0),
+        learning_rate=check_number("fit.learning_rate", fit.get("learning_rate", 0.05),
+                                   positive=True),
+        mode=mode, grid_delay=grid_delay, grid_tau=grid_tau, raw=raw)
+
+
+def load_identify(path: str) -> IdentifySpec:
+    return parse_identify(read_toml(path, "identify"), config_name(path),
+                          os.path.dirname(os.path.abspath(path)))
+
+
+# ---- data ---------------------------------------------------------------------------------------
+
+def read_logs(spec: IdentifySpec, entries) -> list:
+    """Each entry's windows (DcjaxError naming the file if it cannot be used)."""
+    out = []
+    for e in entries:
+        log = load_log(e.path, spec.fmt if spec.columns is None else "columns", spec.columns,
+                       spec.acc_unit, start=e.start, stop=e.stop)
+        out.append(sysid.cut_windows(log, spec.windows, spec.motor_order))
+    return out
+
+
+def channel_variance(data: sysid.LogWindows) -> np.ndarray:
+    """Variance of each channel's masked measurements (the NRMSE's normaliser), (4,)."""
+    m = np.asarray(data.mask)
+    n = m.sum()
+    gyro, acc = np.asarray(data.gyro), np.asarray(data.acc_z)
+    mean_g = np.sum(m[..., None] * gyro, axis=tuple(range(m.ndim))) / n
+    var_g = np.sum(m[..., None] * (gyro - mean_g) ** 2, axis=tuple(range(m.ndim))) / n
+    mean_a = np.sum(m * acc) / n
+    return np.append(var_g, np.sum(m * (acc - mean_a) ** 2) / n)
+
+
+def hover_scale(spec: IdentifySpec, data: sysid.LogWindows) -> float:
+    """The thrust scale that makes the mean predicted acc_z equal the measured mean."""
+    m = np.asarray(data.mask)
+    lead = m.shape[:-2]
+    thrust = np.asarray(sysid.rotor_thrust(np.asarray(data.command), np.asarray(data.vbat),
+                                           spec.cmap.coefficients, spec.cmap.vbat_ref, 1.0))
+    total = thrust.sum(-1)
+    ticks = np.asarray(data.start)[..., None] + np.asarray(data.offset)
+    at = np.take_along_axis(total.reshape(lead + (-1,)), ticks.reshape(lead + (-1,)),
+                            axis=-1).reshape(m.shape)
+    return float(np.sum(m * np.asarray(data.acc_z)) * float(spec.vehicle.mass)
+                 / np.sum(m * at))
+
+
+# ---- parameters ---------------------------------------------------------------------------------
+
+def theta_size(free) -> int:
+    return sum(WIDTH[f] for f in free)
+
+
+def unpack(spec: IdentifySpec, theta, scale0):
+    """(vehicle, thrust_scale) at θ: the base vehicle with the free parameters replaced."""
+    values, i = {}, 0
+    for f in spec.free:
+        values[f] = theta[i:i + WIDTH[f]]
+        i += WIDTH[f]
+    v = spec.vehicle
+    delay = (jnp.clip(DELAY_UNIT * values["mixer_delay"][0], 0.0, spec.max_delay)
+             if "mixer_delay" in values else v.mixer_delay)
+    gain = (1.0 / (TAU_UNIT * jnp.exp(values["motor_gain"][0])) if "motor_gain" in values
+            else v.motor_gain)
+    inertia = v.inertia * jnp.exp(values["inertia"]) if "inertia" in values else v.inertia
+    scale = scale0 * jnp.exp(values["thrust_scale"][0]) if "thrust_scale" in values else scale0
+    return dataclasses.replace(v, mixer_delay=delay, motor_gain=gain, inertia=inertia), scale
+
+
+def theta_at(spec: IdentifySpec, mixer_delay, time_constant) -> np.ndarray:
+    """θ with the given delay and motor time constant, the rest at the base / hover scale."""
+    parts = []
+    for f in spec.free:
+        parts.append({"mixer_delay": [mixer_delay / DELAY_UNIT],
+                      "motor_gain": [math.log(time_constant / TAU_UNIT)],
+                      "thrust_scale": [0.0], "inertia": [0.0, 0.0, 0.0]}[f])
+    return np.concatenate(parts).astype(np.float64)
+
+
+def estimates(spec: IdentifySpec, theta, scale0) -> dict:
+    """The free parameters at θ in SI units (plus the motor time constant 1/λ_η)."""
+    v, scale = unpack(spec, jnp.asarray(theta), scale0)
+    out = {}
+    if "mixer_delay" in spec.free:
+        out["mixer_delay"] = float(v.mixer_delay)
+    if "motor_gain" in spec.free:
+        out["motor_gain"] = float(v.motor_gain)
+        out["motor_time_constant"] = 1.0 / float(v.motor_gain)
+    if "thrust_scale" in spec.free:
+        out["thrust_scale"] = float(scale)
+    if "inertia" in spec.free:
+        out["inertia"] = [float(x) for x in np.asarray(v.inertia)]
+    return out
+
+
+UNITS = {"mixer_delay": "s", "motor_gain": "1/s", "motor_time_constant": "s",
+         "thrust_scale": "1 (times the command map)", "inertia": "kg m²"}
+
+
+# ---- the loss and the fit -----------------------------------------------------------------------
+
+def make_programs(spec: IdentifySpec, steps_per_window: int):
+    """Jitted (loss, sums, fit) for logs stacked on a leading axis.
+
+    loss(θ, data, norm, scale0): mean over the 4 channels of Σ r²/(n·var) (NRMSE²).
+    fit(θ0, data, norm, scale0): Adam for spec.steps iterations → (θ, loss per iteration).
+    """
+    dt = spec.windows.dt
+
+    def sums(theta, data, scale0):
+        vehicle, scale = unpack(spec, theta, scale0)
+        return jax.vmap(lambda d: sysid.residual_sums(vehicle, scale, spec.cmap, d, dt,
+                                                      steps_per_window))(data)
+
+    def loss(theta, data, norm, scale0):
+        sq, n, _ = sums(theta, data, scale0)
+        return jnp.mean(jnp.sum(sq, axis=0) / (jnp.sum(n) * norm))
+
+    if spec.mode == "reverse":
+        value_and_grad = jax.value_and_grad(loss)
+    else:
+        def value_and_grad(theta, *args):
+            return loss(theta, *args), jax.jacfwd(loss)(theta, *args)
+
+    opt = optax.adam(spec.learning_rate)
+
+    def fit(theta0, data, norm, scale0):
+        def step(carry, _):
+            theta, state = carry
+            value, grad = value_and_grad(theta, data, norm, scale0)
+            updates, state = opt.update(grad, state)
+            return (optax.apply_updates(theta, updates), state), value
+        (theta, _), history = jax.lax.scan(step, (theta0, opt.init(theta0)), length=spec.steps)
+        return theta, history
+
+    return jax.jit(loss), jax.jit(sums), jax.jit(fit), value_and_grad
+
+
+def nrmse(spec, sums_fn, theta, data, scale0, norm) -> dict:
+    """NRMSE per channel on stacked logs: sqrt(Σ r²/(n·var)) with var the set's variance."""
+    sq, n, _ = sums_fn(jnp.asarray(theta), data, scale0)
+    value = np.sqrt(np.asarray(jnp.sum(sq, axis=0)) / (float(jnp.sum(n)) * norm))
+    return {c: float(x) for c, x in zip(sysid.CHANNELS, value)}
+
+
+def hold_nrmse(data: sysid.LogWindows, norm) -> dict:
+    """The reference a model must beat: rates held at their window-start value."""
+    m = np.asarray(data.mask)
+    r = np.asarray(data.gyro) - np.asarray(data.omega0)[..., None, :]
+    axes = tuple(range(m.ndim))
+    value = np.sqrt(np.sum(m[..., None] * r * r, axis=axes) / m.sum() / norm[:3])
+    return {c: float(x) for c, x in zip(sysid.CHANNELS[:3], value)}
+
+
+def plant_vehicle(spec: IdentifySpec, est: dict, scale: float) -> Vehicle:
+    """The base vehicle with the identified values (a valid Vehicle: make_vehicle checks it)."""
+    v = spec.vehicle
+    full = sysid.rotor_thrust(np.full((1, 4), spec.cmap.full_scale),
+                              np.full((1,), spec.cmap.vbat_ref or 1.0), spec.cmap.coefficients,
+                              spec.cmap.vbat_ref, scale)
+    tw = 4.0 * float(np.asarray(full)[0, 0]) / (float(v.mass) * GRAVITY)
+    params = dict(mass=float(v.mass), inertia=est.get("inertia", np.asarray(v.inertia).tolist()),
+                  arm=float(v.arm), kappa=float(v.kappa), thrust_to_weight=tw,
+                  motor_gain=est.get("motor_gain", float(v.motor_gain)),
+                  mixer_delay=est.get("mixer_delay", float(v.mixer_delay)),
+                  position_delay=float(v.position_delay), drag_coeff=float(v.drag_coeff),
+                  name=spec.name, position_hz=v.position_hz, attitude_hz=v.attitude_hz,
+                  mixer_hz=v.mixer_hz)
+    return make_vehicle(dtype=jnp.float64, **params)
+
+
+def scale_of_plant(spec: IdentifySpec, vehicle: Vehicle) -> float:
+    """The command map's scale a plant's thrust_to_weight implies (inverse of plant_vehicle)."""
+    full = sysid.rotor_thrust(np.full((1, 4), spec.cmap.full_scale),
+                              np.full((1,), spec.cmap.vbat_ref or 1.0), spec.cmap.coefficients,
+                              spec.cmap.vbat_ref, 1.0)
+    return float(vehicle.thrust_to_weight) * float(vehicle.mass) * GRAVITY / (
+        4.0 * float(np.asarray(full)[0, 0]))
+
+
+def _labelled(entries, windows, set_name):
+    return [{"log": e.label, "path": e.path, "set": set_name, "windows": int(w.start.shape[0])}
+            for e, w in zip(entries, windows)]
+
+
+def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
+             loaded: tuple | None = None) -> dict:
+    """Fit the config's logs; write identify.json, plant.toml and the plots when out_dir.
+
+    loaded: optional (train, test) lists of `FlightLog`s used instead of reading the config's
+    files (synthetic logs; the entries then only name them)."""
+    t_start = time.perf_counter()
+    say = print if progress else (lambda *a, **k: None)
+    if loaded is None:
+        train_w, test_w = read_logs(spec, spec.train), read_logs(spec, spec.test)
+    else:
+        train_w, test_w = ([sysid.cut_windows(log, spec.windows, spec.motor_order) for log in logs]
+                           for logs in loaded)
+    all_w = train_w + test_w
+    steps_pw = max(sysid.window_steps(w) for w in all_w)
+    stacked = sysid.stack_windows(all_w)
+    data_all = jax.tree.map(jnp.asarray, stacked)
+    n_train = len(train_w)
+    take = lambda d, idx: jax.tree.map(lambda x: x[np.asarray(idx)], d)  # noqa: E731
+    data_train = take(data_all, range(n_train))
+    norm_train = channel_variance(jax.tree.map(np.asarray, data_train))
+    scale0 = hover_scale(spec, jax.tree.map(np.asarray, data_train))
+    loss_fn, sums_fn, fit_fn, _ = make_programs(spec, steps_pw)
+    say(f"identify {spec.name}: {n_train} train + {len(test_w)} test logs, "
+        f"{int(np.asarray(stacked.mask).sum())} samples in {int(np.asarray(stacked.start).size)} "
+        f"windows; free {list(spec.free)}")
+
+    # 1. the loss surface, one batched call over the grid
+    dd, tt = np.meshgrid(spec.grid_delay, spec.grid_tau, indexing="ij")
+    thetas = np.stack([theta_at(spec, d, t) for d, t in zip(dd.ravel(), tt.ravel())])
+    # one compiled call; lax.map in batches of GRID_BATCH bounds the memory (a full vmap holds
+    # every grid point's rotor-thrust history at once)
+    surface = np.asarray(jax.jit(lambda th, d, n, s: jax.lax.map(
+        lambda t: loss_fn(t, d, n, s), th, batch_size=GRID_BATCH))(
+        jnp.asarray(thetas), data_train, norm_train, scale0)).reshape(dd.shape)
+    if not np.all(np.isfinite(surface)):
+        raise DcjaxError("the loss is not finite on part of the grid: check the logs' units")
+    i_best = np.unravel_index(np.argmin(surface), surface.shape)
+    theta0 = thetas[np.argmin(surface.ravel())]
+    say(f"  grid {surface.size} points: best mixer_delay {dd[i_best] * 1e3:.1f} ms, "
+        f"time constant {tt[i_best] * 1e3:.1f} ms, loss {surface[i_best]:.4f}")
+
+    # 2. the joint fit on the training logs
+    theta, history = fit_fn(jnp.asarray(theta0), data_train, norm_train, scale0)
+    theta = np.asarray(theta)
+    if not np.all(np.isfinite(theta)):
+        raise DcjaxError("the fit diverged (non-finite parameters): lower fit.learning_rate")
+    joint = estimates(spec, theta, scale0)
+    say(f"  joint fit: " + ", ".join(f"{k} {_fmt(v)}" for k, v in joint.items()))
+
+    # 3. every log alone, vmapped over logs (each with its own normaliser and hover scale)
+    singles = jax.tree.map(lambda x: x[:, None], data_all)
+    norms = np.stack([channel_variance(jax.tree.map(lambda x: np.asarray(x)[i:i + 1], data_all))
+                      for i in range(len(all_w))])
+    scales = np.array([hover_scale(spec, jax.tree.map(lambda x: np.asarray(x)[i:i + 1], data_all))
+                       for i in range(len(all_w))])
+    per_theta, _ = jax.jit(jax.vmap(fit_fn, in_axes=(None, 0, 0, 0)))(
+        jnp.asarray(theta0), singles, jnp.asarray(norms), jnp.asarray(scales))
+    per_theta = np.asarray(per_theta)
+
+    entries = list(spec.train) + list(spec.test)
+    sets = ["train"] * n_train + ["test"] * len(test_w)
+    per_log = []
+    for i, (e, s) in enumerate(zip(entries, sets)):
+        one = take(data_all, [i])
+        per_log.append({"log": e.label, "path": e.path, "set": s,
+                        "windows": int(all_w[i].start.shape[0]),
+                        "estimates": estimates(spec, per_theta[i], scales[i]),
+                        "nrmse": nrmse(spec, sums_fn, theta, one, scale0, norms[i]),
+                        "hold_nrmse": hold_nrmse(jax.tree.map(np.asarray, one), norms[i])})
+    train_est = [p["estimates"] for p in per_log if p["set"] == "train"]
+    result = {
+        "provenance": provenance(spec.raw, "identify"),
+        "name": spec.name, "vehicle": spec.vehicle_label, "free": list(spec.free),
+        "units": {k: UNITS[k] for k in joint},
+        "estimates": joint,
+        "uncertainty": spread(train_est),
+        "per_log": per_log,
+        "train_nrmse": nrmse(spec, sums_fn, theta, data_train, scale0, norm_train),
+        "test_nrmse": (nrmse(spec, sums_fn, theta, take(data_all, range(n_train, len(all_w))),
+                             scale0, channel_variance(jax.tree.map(
+                                 np.asarray, take(data_all, range(n_train, len(all_w))))))
+                       if test_w else None),
+        "hold_nrmse": {"train": hold_nrmse(jax.tree.map(np.asarray, data_train), norm_train)},
+        "loss": {"grid_best": float(surface[i_best]), "final": float(np.asarray(history)[-1])
+                 if spec.steps else None},
+        "model": {"window_s": spec.windows.window, "stride_s": spec.windows.stride,
+                  "dt_s": spec.windows.dt, "command_map": spec.command_map,
+                  "command_map_source": sysid.COMMAND_MAPS[spec.command_map]["source"],
+                  "vbat_ref_V": spec.cmap.vbat_ref, "motor_order": list(spec.motor_order),
+                  "thrust_scale_at_hover": scale0, "gradient_mode": spec.mode,
+                  "steps": spec.steps, "learning_rate": spec.learning_rate},
+        "notes": NOTES,
+        "seconds": None,
+    }
+    plant = plant_vehicle(spec, joint, joint.get("thrust_scale", scale0))
+    result["plant"] = {"thrust_to_weight": float(plant.thrust_to_weight),
+                       "motor_gain": float(plant.motor_gain),
+                       "mixer_delay": float(plant.mixer_delay)}
+    result["seconds"] = time.perf_counter() - t_start
+    say(f"  train NRMSE {_fmt(result['train_nrmse'])}; test NRMSE {_fmt(result['test_nrmse'])} "
+        f"({result['seconds']:.1f} s)")
+    if out_dir:
+        os.makedirs(out_dir, exist_ok=True)
+        atomic_write(os.path.join(out_dir, "identify.json"), json.dumps(result, indent=2) + "\n")
+        atomic_write(os.path.join(out_dir, "plant.toml"),
+                     f"# identified by dcjax identify ({spec.name}); see identify.json\n"
+                     + vehicle_toml(plant))
+        from dcjax.identify_plots import plot_fit, plot_per_log, plot_surface
+        plot_surface(spec, dd, tt, surface, joint, os.path.join(out_dir, "loss_surface.png"))
+        plot_per_log(result, os.path.join(out_dir, "per_log.png"))
+        show_i = n_train if test_w else 0
+        one = jax.tree.map(lambda x: x[show_i], data_all)
+        gyro, acc = sysid.predict(*unpack(spec, jnp.asarray(theta), scale0), spec.cmap, one,
+                                  spec.windows.dt, steps_pw)
+        plot_fit(jax.tree.map(np.asarray, one), np.asarray(gyro),
+                 np.asarray(acc), entries[show_i].label, sets[show_i],
+                 os.path.join(out_dir, "fit_test.png"))
+        say(f"  wrote {out_dir}/identify.json, plant.toml, loss_surface.png, per_log.png, "
+            f"fit_test.png")
+    return result
+
+
+def spread(per_log_estimates: list) -> dict:
+    """Sample std (ddof 1), min and max of each estimate over logs fitted alone."""
+    out = {"kind": (f"sample standard deviation (and min, max) of the estimates of the "
+                    f"{len(per_log_estimates)} training logs, each fitted alone: the spread "
+                    f"across flights, not a confidence interval")}
+    if not per_log_estimates:
+        return out
+    for key in per_log_estimates[0]:
+        vals = np.array([e[key] for e in per_log_estimates], np.float64)
+        std = vals.std(axis=0, ddof=1) if len(vals) > 1 else np.full(vals.shape[1:], np.nan)
+        out[key] = {"std": _plain(std), "min": _plain(vals.min(axis=0)),
+                    "max": _plain(vals.max(axis=0))}
+    return out
+
+
+def _plain(x):
+    x = np.asarray(x)
+    if x.ndim == 0:
+        return None if not np.isfinite(x) else float(x)
+    return [None if not np.isfinite(v) else float(v) for v in x]
+
+
+def _fmt(v):
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} {_fmt(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, list):
+        return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+    if v is None:
+        return "-"
+    return f"{v:.4g}"
+
+
+def evaluate(spec: IdentifySpec, plant_path: str, out_dir: str | None,
+             progress: bool = True) -> dict:
+    """Score a vehicle file on the config's logs without fitting (NRMSE per log and set)."""
+    from dcjax.vehicle_file import load_vehicle
+
+    plant = load_vehicle(plant_path, dtype=jnp.float64)
+    spec_p = dataclasses.replace(spec, vehicle=plant, free=("thrust_scale",))
+    scale = scale_of_plant(spec_p, plant)
+    train_w, test_w = read_logs(spec_p, spec_p.train), read_logs(spec_p, spec_p.test)
+    all_w = train_w + test_w
+    steps_pw = max(sysid.window_steps(w) for w in all_w)
+    data = jax.tree.map(jnp.asarray, sysid.stack_windows(all_w))
+    _, sums_fn, _, _ = make_programs(spec_p, steps_pw)
+    theta = np.zeros(1)
+    take = lambda idx: jax.tree.map(lambda x: x[np.asarray(idx)], data)  # noqa: E731
+    n_train = len(train_w)
+    entries = list(spec.train) + list(spec.test)
+    per_log = []
+    for i, e in enumerate(entries):
+        one = take([i])
+        norm = channel_variance(jax.tree.map(np.asarray, one))
+        per_log.append({"log": e.label, "path": e.path, "set": "train" if i < n_train else "test",
+                        "nrmse": nrmse(spec_p, sums_fn, theta, one, scale, norm)})
+    sets = {}
+    for name, idx in (("train", range(n_train)), ("test", range(n_train, len(all_w)))):
+        if len(idx):
+            d = take(idx)
+            sets[f"{name}_nrmse"] = nrmse(spec_p, sums_fn, theta, d, scale,
+                                          channel_variance(jax.tree.map(np.asarray, d)))
+        else:
+            sets[f"{name}_nrmse"] = None
+    result = {"provenance": provenance(spec.raw, "identify --evaluate"), "plant": plant_path,
+              "thrust_scale": scale, "mixer_delay": float(plant.mixer_delay),
+              "motor_gain": float(plant.motor_gain), **sets, "per_log": per_log}
+    if progress:
+        print(f"evaluate {plant_path} on {spec.name}: train NRMSE {_fmt(sets['train_nrmse'])}; "
+              f"test NRMSE {_fmt(sets['test_nrmse'])}")
+    if out_dir:
+        os.makedirs(out_dir, exist_ok=True)
+        atomic_write(os.path.join(out_dir, "evaluate.json"), json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def run_identify_file(path: str, out_dir: str | None = None, evaluate_plant: str | None = None,
+                      progress: bool = True) -> dict:
+    spec = load_identify(path)
+    out_dir = out_dir or os.path.join("results", spec.name)
+    if evaluate_plant:
+        return evaluate(spec, evaluate_plant, out_dir, progress)
+    return identify(spec, out_dir, progress)

@@ -1,0 +1,200 @@
+"""Identification (dcjax identify): the model against the closed loop it borrows from, gradients
+against finite differences, recovery of known plants from synthetic 100 Hz logs, and the
+command's boundary."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dcjax import sysid
+from dcjax.clock import SimConfig, capacities_for_all
+from dcjax.closed_loop import rollout_trace
+from dcjax.controllers import controller, known_compensation
+from dcjax.errors import DcjaxError
+from dcjax.identify import identify, make_programs, parse_identify, theta_at
+from dcjax.synthetic import band_limited_noise, synthetic_log
+from dcjax.trajectory import figure_eight
+from dcjax.vehicle import crazyflie
+
+DATA = os.path.join(os.path.dirname(__file__), "data")
+EXCERPTS = [os.path.join(DATA, "nanobench_B2_circle_fast_rep1_excerpt.csv"),
+            os.path.join(DATA, "nanobench_B3_figure8_fast_rep1_excerpt.csv")]
+
+
+@pytest.fixture(scope="module")
+def excited_trace():
+    """A 1.5 s Comb. DC flight with a fractional Δ_η and mixer excitation (float64)."""
+    v = crazyflie(jnp.float64, mixer_delay=0.0073, motor_gain=50.0)
+    config = capacities_for_all([v], SimConfig(duration=1.5, dtype="float64"))
+    ctrl = known_compensation(controller("comb_dc", v), v)
+    signal = 0.1 * 0.081 * band_limited_noise(np.random.default_rng(0), 750, 4, 0.002, 15.0)
+    _, trace = jax.jit(rollout_trace, static_argnames="config")(
+        v, ctrl, figure_eight(dtype=jnp.float64), config=config, excitation=jnp.asarray(signal))
+    return v, jax.tree.map(np.asarray, trace)
+
+
+def test_actuator_model_reproduces_the_closed_loops_rotor_thrusts(excited_trace):
+    """The shift + associative scan gives the ring buffer + sub-step switch's η exactly once the
+    delay line's different pre-t=0 history has decayed (e^{-50·0.6} ≈ 1e-13)."""
+    v, tr = excited_trace
+    _, _, eta_end = jax.jit(sysid.actuator_thrusts, static_argnums=3)(
+        jnp.asarray(tr.command), v.mixer_delay, v.motor_gain, 1e-3)
+    err = np.abs(np.asarray(eta_end) - tr.eta)
+    assert np.max(err[600:]) < 1e-10
+    assert np.max(err[:20]) > 1e-6          # the comparison can fail: the starts differ
+
+
+def test_window_rates_reproduce_the_closed_loops_body_rates(excited_trace):
+    v, tr = excited_trace
+    start, mid, end = (np.asarray(x) for x in jax.jit(sysid.actuator_thrusts, static_argnums=3)(
+        jnp.asarray(tr.command), v.mixer_delay, v.motor_gain, 1e-3))
+    k0, steps = 900, 200
+    rates = jax.jit(sysid.window_rates, static_argnums=6)(v, jnp.asarray(tr.omega_b[k0 - 1]), jnp.asarray(tr.quat[k0 - 1]),
+                               start[k0:k0 + steps], mid[k0:k0 + steps], end[k0:k0 + steps], 1e-3)
+    assert np.max(np.abs(np.asarray(rates)[1:] - tr.omega_b[k0:k0 + steps])) < 1e-9
+    assert np.max(np.abs(tr.omega_b[k0:k0 + steps])) > 0.1   # the window does rotate
+
+
+def test_command_map_inverse_round_trips():
+    coeffs = sysid.COMMAND_MAPS["forster2015"]["coefficients"]
+    pwm = np.array([[20000.0, 35000.0, 50000.0, 65000.0]])
+    vbat = np.array([3.6])
+    thrust = np.asarray(sysid.rotor_thrust(pwm, vbat, coeffs, 3.7, 0.7))
+    assert np.allclose(sysid.command_for_thrust(thrust, vbat, coeffs, 3.7, 0.7), pwm, rtol=1e-9)
+
+
+def _spec(names, **model):
+    raw = {"name": "t", "logs": {"train": names},
+           "model": {"window": 0.05, "stride": 0.05, **model},
+           "fit": {"steps": 150, "learning_rate": 0.05,
+                   "grid": {"mixer_delay": {"start": 0.0, "stop": 0.03, "num": 7},
+                            "motor_time_constant": {"start": 0.015, "stop": 0.12, "num": 7,
+                                                    "log": True}}}}
+    return parse_identify(raw)
+
+
+TRUTHS = [(0.0, 0.020), (0.0, 0.080), (0.020, 0.020), (0.020, 0.080), (0.010, 0.050)]
+
+
+@pytest.fixture(scope="module")
+def synthetic_logs():
+    logs = []
+    for i, (delay, tau) in enumerate(TRUTHS):
+        v = crazyflie(jnp.float64, mixer_delay=delay, motor_gain=1.0 / tau)
+        logs.append(synthetic_log(v, thrust_scale=0.7, seed=i, duration=12.0,
+                                  path=f"synthetic_{i}"))
+    return logs
+
+
+def test_gradients_match_finite_differences_in_both_modes(synthetic_logs):
+    spec = _spec(["a"])
+    win = sysid.cut_windows(synthetic_logs[4], spec.windows, spec.motor_order)
+    data = jax.tree.map(jnp.asarray, sysid.stack_windows([win]))
+    norm = np.ones(4)
+    theta = jnp.asarray(theta_at(spec, 0.0073, 0.045) + np.array([0.0, 0.0, 0.02]))
+    grads = {}
+    for mode in ("reverse", "forward"):
+        spec_m = dataclasses.replace(spec, mode=mode)
+        loss, _, _, value_and_grad = make_programs(spec_m, sysid.window_steps(win))
+        grads[mode] = np.asarray(jax.jit(value_and_grad)(theta, data, norm, 0.7)[1])
+    h = 1e-5
+    fd = np.array([(float(loss(theta.at[i].add(h), data, norm, 0.7))
+                    - float(loss(theta.at[i].add(-h), data, norm, 0.7))) / (2 * h)
+                   for i in range(theta.size)])
+    for mode, g in grads.items():
+        assert np.allclose(g, fd, rtol=1e-4, atol=1e-7), (mode, g, fd)
+    assert np.all(np.abs(fd) > 1e-4)        # every coordinate moves the loss
+
+
+@pytest.fixture(scope="module")
+def recovered(synthetic_logs):
+    """Each synthetic log (100 Hz, gyro/acc noise, 1 ms timestamp jitter, whole PWM counts, a
+    draining battery) fitted alone: the per-log estimates of one identify call."""
+    spec = _spec([log.path for log in synthetic_logs])
+    return identify(spec, None, progress=False, loaded=(synthetic_logs, []))["per_log"]
+
+
+def test_identify_recovers_the_dead_time_and_thrust_scale(recovered):
+    """Δ_η within 1 ms and the command map's scale within 10 % over the grid of true plants."""
+    for (delay, tau), rec in zip(TRUTHS, recovered):
+        est = rec["estimates"]
+        assert abs(est["mixer_delay"] - delay) < 1e-3, (delay, tau, est)
+        assert abs(est["thrust_scale"] / 0.7 - 1.0) < 0.10, (delay, tau, est)
+
+
+@pytest.mark.xfail(strict=True, reason="measured shortfall (issue 10): 1/λ_η is off by 10-55 % "
+                   "at 3 of the 5 true plants (worst: Δ_η = 0, 1/λ_η = 80 ms, estimated ~120 ms "
+                   "with the delay pinned at its bound 0); see the README's identification notes")
+def test_identify_recovers_the_motor_time_constant_within_10_percent(recovered):
+    for (delay, tau), rec in zip(TRUTHS, recovered):
+        est = rec["estimates"]
+        assert abs(est["motor_time_constant"] / tau - 1.0) < 0.10, (delay, tau, est)
+
+
+@pytest.mark.parametrize("raw, message", [
+    ({"logs": {"train": ["x.csv"]}, "fre": ["mixer_delay"]}, "fre"),
+    ({"logs": {"train": ["x.csv"]}, "free": ["mass"]}, "free must be"),
+    ({"logs": {"train": ["x.csv"]}, "motor_order": [1, 2, 3, 3]}, "motor_order"),
+    ({"logs": {"test": ["x.csv"]}}, "train"),
+    ({"logs": {"train": []}}, "logs.train is empty"),
+    ({"logs": {"train": [{"path": "x.csv", "until": 3}]}}, "until"),
+    ({"logs": {"train": ["x.csv"]}, "fit": {"mode": "sideways"}}, "fit.mode"),
+    ({"logs": {"train": ["x.csv"]}, "model": {"window": 0.001}}, "model.window"),
+    ({"logs": {"train": ["x.csv"]}, "model": {"command_map": "linear"}}, "command_map"),
+    ({"logs": {"train": ["x.csv"]}, "fit": {"grid": {"mixer_delay": [0.0, 0.2]}}}, "max_delay"),
+])
+def test_bad_identify_configs_name_the_key(raw, message):
+    with pytest.raises(DcjaxError, match=message):
+        parse_identify(raw)
+
+
+def test_a_log_that_never_leaves_the_ground_is_refused(tmp_path):
+    spec = _spec([EXCERPTS[0]], min_altitude=50.0)
+    with pytest.raises(DcjaxError, match="never climbs 50 m"):
+        identify(spec, None, progress=False)
+
+
+def test_cli_identify_then_evaluate_on_the_shipped_excerpts(tmp_path):
+    """End to end on the two 4 s NanoBench excerpts: files written, a plant.toml the other
+    commands accept, and --evaluate of it reproduces the fit's own NRMSE."""
+    cfg = tmp_path / "id.toml"
+    cfg.write_text(f"""
+name = "excerpt"
+[logs]
+train = ["{EXCERPTS[0]}"]
+test = ["{EXCERPTS[1]}"]
+[model]
+skip = 0.3
+[fit]
+steps = 20
+grid = {{ mixer_delay = {{ start = 0.0, stop = 0.02, num = 3 }}, motor_time_constant = [0.03, 0.06] }}
+""")
+    out = tmp_path / "out"
+    env = dict(os.environ)
+    run = lambda *args: subprocess.run(  # noqa: E731
+        [sys.executable, "-m", "dcjax.cli", "--devices", "1", "identify", str(cfg), "--out",
+         str(out), "--no-progress", *args], capture_output=True, text=True, env=env, timeout=300)
+    done = run()
+    assert done.returncode == 0, done.stderr
+    result = json.loads((out / "identify.json").read_text())
+    assert set(result["estimates"]) == {"mixer_delay", "motor_gain", "motor_time_constant",
+                                        "thrust_scale"}
+    assert [p["set"] for p in result["per_log"]] == ["train", "test"]
+    assert set(result["test_nrmse"]) == set(sysid.CHANNELS)
+    for name in ("plant.toml", "loss_surface.png", "per_log.png", "fit_test.png"):
+        assert (out / name).stat().st_size > 0
+    from dcjax.vehicle_file import load_vehicle
+    plant = load_vehicle(str(out / "plant.toml"), dtype=jnp.float64)
+    assert float(plant.mixer_delay) == pytest.approx(result["estimates"]["mixer_delay"])
+    done = run("--evaluate", str(out / "plant.toml"))
+    assert done.returncode == 0, done.stderr
+    scored = json.loads((out / "evaluate.json").read_text())
+    for c in sysid.CHANNELS:
+        assert scored["train_nrmse"][c] == pytest.approx(result["train_nrmse"][c], rel=1e-6)
