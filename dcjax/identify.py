@@ -375,11 +375,6 @@ def scale_of_plant(spec: IdentifySpec, vehicle: Vehicle) -> float:
         4.0 * float(np.asarray(full)[0, 0]))
 
 
-def _labelled(entries, windows, set_name):
-    return [{"log": e.label, "path": e.path, "set": set_name, "windows": int(w.start.shape[0])}
-            for e, w in zip(entries, windows)]
-
-
 def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
              loaded: tuple | None = None) -> dict:
     """Fit the config's logs; write identify.json, plant.toml and the plots when out_dir.
