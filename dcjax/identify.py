@@ -423,7 +423,7 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
     if not np.all(np.isfinite(theta)):
         raise DcjaxError("the fit diverged (non-finite parameters): lower fit.learning_rate")
     joint = estimates(spec, theta, scale0)
-    say(f"  joint fit: " + ", ".join(f"{k} {_fmt(v)}" for k, v in joint.items()))
+    say("  joint fit: " + ", ".join(f"{k} {_fmt(v)}" for k, v in joint.items()))
 
     # 3. every log alone, vmapped over logs (each with its own normaliser and hover scale)
     singles = jax.tree.map(lambda x: x[:, None], data_all)
