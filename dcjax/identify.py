@@ -349,13 +349,18 @@ def hold_nrmse(data: sysid.LogWindows, norm) -> dict:
     return {c: float(x) for c, x in zip(sysid.CHANNELS[:3], value)}
 
 
+def full_command_thrust(spec: IdentifySpec) -> float:
+    """One rotor's thrust (N) at the full command and vbat_ref, at unit scale."""
+    full = sysid.rotor_thrust(np.full((1, 4), spec.cmap.full_scale),
+                              np.full((1,), spec.cmap.vbat_ref or 1.0), spec.cmap.coefficients,
+                              spec.cmap.vbat_ref, 1.0)
+    return float(np.asarray(full)[0, 0])
+
+
 def plant_vehicle(spec: IdentifySpec, est: dict, scale: float) -> Vehicle:
     """The base vehicle with the identified values (a valid Vehicle: make_vehicle checks it)."""
     v = spec.vehicle
-    full = sysid.rotor_thrust(np.full((1, 4), spec.cmap.full_scale),
-                              np.full((1,), spec.cmap.vbat_ref or 1.0), spec.cmap.coefficients,
-                              spec.cmap.vbat_ref, scale)
-    tw = 4.0 * float(np.asarray(full)[0, 0]) / (float(v.mass) * GRAVITY)
+    tw = 4.0 * scale * full_command_thrust(spec) / (float(v.mass) * GRAVITY)
     params = dict(mass=float(v.mass), inertia=est.get("inertia", np.asarray(v.inertia).tolist()),
                   arm=float(v.arm), kappa=float(v.kappa), thrust_to_weight=tw,
                   motor_gain=est.get("motor_gain", float(v.motor_gain)),
@@ -368,11 +373,8 @@ def plant_vehicle(spec: IdentifySpec, est: dict, scale: float) -> Vehicle:
 
 def scale_of_plant(spec: IdentifySpec, vehicle: Vehicle) -> float:
     """The command map's scale a plant's thrust_to_weight implies (inverse of plant_vehicle)."""
-    full = sysid.rotor_thrust(np.full((1, 4), spec.cmap.full_scale),
-                              np.full((1,), spec.cmap.vbat_ref or 1.0), spec.cmap.coefficients,
-                              spec.cmap.vbat_ref, 1.0)
     return float(vehicle.thrust_to_weight) * float(vehicle.mass) * GRAVITY / (
-        4.0 * float(np.asarray(full)[0, 0]))
+        4.0 * full_command_thrust(spec))
 
 
 def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,

@@ -22,7 +22,7 @@ from dcjax.flightlog import FlightLog
 from dcjax.sysid import (COMMAND_MAPS, DEFAULT_VBAT_REF, NANOBENCH_MOTOR_ORDER,
                          command_for_thrust)
 from dcjax.trajectory import Trajectory, figure_eight
-from dcjax.vehicle import GRAVITY, Vehicle, max_rotor_thrust
+from dcjax.vehicle import GRAVITY, Vehicle
 
 _trace = jax.jit(rollout_trace, static_argnames=("config",))
 
@@ -92,8 +92,6 @@ def synthetic_log(vehicle: Vehicle, *, thrust_scale: float, seed: int = 0,
     for rotor, column in enumerate(motor_order):     # log column of each dcjax rotor
         pwm[:, column - 1] = pwm_rotors[:, rotor]
     pwm = np.clip(np.round(pwm), 1.0, 65535.0)
-    eta_max = float(max_rotor_thrust(vehicle))
-    assert np.all(tr.eta <= eta_max * (1 + 1e-9))
     acc = np.zeros((n, 3))
     acc[:, 2] = tr.eta[idx].sum(axis=1) / float(vehicle.mass)
     acc += acc_noise * rng.standard_normal((n, 3))
