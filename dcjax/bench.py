@@ -1,5 +1,6 @@
 """`dcjax bench`: rollout throughput, compile time and memory, forward and gradient, against
-NumPy and per-rollout Python-loop baselines of the same closed loop.
+baselines of the same closed loop: a compiled numba program (benchmarks/numba_baseline.py, when
+numba is installed), NumPy vectorised over the batch, and a per-rollout Python loop.
 
 rollout-steps/s = rollouts × physics steps / wall seconds, for 10 s rollouts at 1 kHz on the
 Crazyflie (its 500 Hz attitude loop makes it the heavier of the two presets) flying the
@@ -154,8 +155,61 @@ def bench_compile_all(config, vehicle=None):
     return time.perf_counter() - t0
 
 
+def _baseline_record(implementation, controller_name, batch, dtype, rate, **extra):
+    return {"implementation": implementation, "controller": controller_name, "batch": batch,
+            "dtype": dtype, "rollout_steps_per_s": rate, **extra}
+
+
+def load_numba_baseline():
+    """`benchmarks/numba_baseline.py` of this checkout, or (None, why) when it cannot run (numba
+    absent, or dcjax installed without its repository)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "numba_baseline.py"
+    if importlib.util.find_spec("numba") is None:
+        return None, "numba is not installed (pip install -e '.[bench]')"
+    if not path.exists():
+        return None, f"{path} not found (the baseline ships with the repository, not the wheel)"
+    spec = importlib.util.spec_from_file_location("dcjax_numba_baseline", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module, None
+
+
+def bench_numba(config, controllers, batch, dtypes, repeats, progress=print, vehicle=None):
+    """The compiled numba program of the same closed loop, at dcjax's own batch and horizon
+    (compilation excluded, as for dcjax). Returns (records, skipped reason or None)."""
+    module, why = load_numba_baseline()
+    if module is None:
+        progress(f"  baseline numba skipped: {why}")
+        return [], why
+    import dataclasses
+
+    out = []
+    for dtype in dtypes:
+        cfg = dataclasses.replace(config, dtype=dtype)
+        # numba compiles at the first call: time one short rollout
+        one = jax.tree.map(np.asarray, _inputs(1, jnp.dtype(dtype), "comb_dc", vehicle))
+        short = module.pack(*one, dataclasses.replace(cfg, duration=loop_structure(
+            vehicle or crazyflie(), cfg).dt_position))
+        t0 = time.perf_counter()
+        module.run(short, dtype)
+        compile_s = time.perf_counter() - t0
+        for name in controllers:
+            args = jax.tree.map(np.asarray, _inputs(batch, jnp.dtype(dtype), name, vehicle))
+            rate = module.rate(module.pack(*args, cfg), dtype, repeats)
+            out.append(_baseline_record("numba", name, batch, dtype, rate,
+                                        horizon_s=cfg.duration, compile_s=compile_s,
+                                        repeats=repeats))
+            progress(f"  baseline numba       {dtype} batch {batch:>5} {name:9s} "
+                     f"{rate:.3g} rollout-steps/s")
+    return out, None
+
+
 def bench_baselines(config, progress=print, vehicle=None):
-    """NumPy (vectorised over the batch) and a per-rollout Python loop, Casc. PID, float64."""
+    """NumPy (vectorised over the batch) and a per-rollout Python loop, Casc. PID, float64,
+    over 1 s (they are 10³–10⁴ times slower, so the rate is steady well before that)."""
     import dataclasses
 
     from dcjax.baseline_numpy import initial_state, run_numpy_batch, run_python_loop
@@ -163,17 +217,16 @@ def bench_baselines(config, progress=print, vehicle=None):
     cfg = dataclasses.replace(config, duration=1.0, dtype="float64")
     steps = loop_structure(vehicle or crazyflie(), cfg).n_steps
     out = []
-    for label, fn, batch in (("numpy_vectorised", run_numpy_batch, 256),
+    for label, fn, batch in (("numpy", run_numpy_batch, 256),
                              ("python_loop", run_python_loop, 2)):
         args = _inputs(batch, jnp.float64, vehicle=vehicle)
         state = initial_state(*args, cfg)
         t0 = time.perf_counter()
         fn(*args, cfg, state=state)
         wall = time.perf_counter() - t0
-        out.append({"baseline": label, "controller": "casc_pid", "batch": batch,
-                    "dtype": "float64", "horizon_s": cfg.duration,
-                    "rollout_steps_per_s": batch * steps / wall})
-        progress(f"  baseline {label:17s} batch {batch:>4}: "
+        out.append(_baseline_record(label, "casc_pid", batch, "float64", batch * steps / wall,
+                                    horizon_s=cfg.duration))
+        progress(f"  baseline {label:11s}  float64 batch {batch:>5} casc_pid  "
                  f"{out[-1]['rollout_steps_per_s']:.3g} rollout-steps/s")
     return out
 
@@ -243,6 +296,19 @@ def plot_rates(records, out_file):
     plt.close(fig)
 
 
+def speedup_over_baselines(records, baselines) -> dict:
+    """dcjax's forward rate over each baseline's, same controller and dtype, dcjax at its best
+    batch ("dcjax_over_<implementation>_<controller>_<dtype>"; None where dcjax has no such run)."""
+    out = {}
+    for b in baselines:
+        best = max((r["rollout_steps_per_s"] for r in records if r["mode"] == "forward"
+                    and r["controller"] == b["controller"] and r["dtype"] == b["dtype"]),
+                   default=None)
+        key = f"dcjax_over_{b['implementation']}_{b['controller']}_{b['dtype']}"
+        out[key] = best / b["rollout_steps_per_s"] if best else None
+    return out
+
+
 def run_bench(quick: bool = False, out_file: str = "results/bench.json", progress=print,
               vehicle=None, vehicle_label: str = "crazyflie") -> dict:
     """The whole suite (quick: forward float32 at batch 4096 for every controller, compile time
@@ -271,19 +337,19 @@ def run_bench(quick: bool = False, out_file: str = "results/bench.json", progres
         compile_all = bench_compile_all(config, vehicle)
     progress(f"  compile, all five controllers in one forward program: {compile_all:.2f} s")
     step_sizes = [] if quick else bench_step_sizes(4096, progress, vehicle)
-    baselines = bench_baselines(config, progress, vehicle)
-    best = {d: max((r["rollout_steps_per_s"] for r in records if r["mode"] == "forward"
-                    and r["controller"] == "casc_pid" and r["dtype"] == d), default=None)
-            for d in ("float32", "float64")}
-    speedups = {f"{b['baseline']}_vs_dcjax_{d}": (best[d] / b["rollout_steps_per_s"]
-                                                  if best[d] else None)
-                for b in baselines for d in best}
+    numba_dtypes = [label for label, _ in dtypes]
+    numba_controllers = ("comb_dc",) if quick else CONTROLLER_NAMES
+    numba_records, numba_skipped = bench_numba(config, numba_controllers, 4096, numba_dtypes,
+                                               1 if quick else 3, progress, vehicle)
+    baselines = numba_records + bench_baselines(config, progress, vehicle)
+    speedups = speedup_over_baselines(records, baselines)
     result = {
         "provenance": provenance({"quick": quick, "vehicle": vehicle_label}, "bench"),
         "vehicle": vehicle_label, "trajectory": "figure8", "duration_s": DURATION, "dt_s": 1e-3,
         "quick": quick, "results": records, "compile_all_controllers_s": compile_all,
         "step_sizes": step_sizes,
-        "baselines": baselines, "speedup_over_baselines": speedups,
+        "baselines": baselines, "numba_skipped": numba_skipped,
+        "speedup_over_baselines": speedups,
         "wall_s": time.perf_counter() - t_start,
     }
     os.makedirs(os.path.dirname(out_file) or ".", exist_ok=True)

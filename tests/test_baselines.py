@@ -1,6 +1,7 @@
 """The benchmark baselines fly the same closed loop as dcjax (so the speed-ups are honest)."""
 
 import numpy as np
+import pytest
 
 import dcjax
 from dcjax.baseline_numpy import run_numpy_batch, run_python_loop
@@ -29,3 +30,60 @@ def test_numpy_and_python_loop_baselines_match_dcjax_in_float64():
     rmse_loop, _ = run_python_loop(*args, cfg)
     np.testing.assert_allclose(rmse_loop, np.asarray(m.rmse), rtol=BASELINE_RTOL)
     assert np.all(np.asarray(m.rmse) > 1e-3), "the rollouts must track with visible error"
+
+
+def _numba_baseline():
+    pytest.importorskip("numba", reason="numba is the optional [bench] extra "
+                        "(pip install -e '.[bench]'); the compiled baseline needs it")
+    from benchmarks import numba_baseline
+
+    return numba_baseline
+
+
+def _all_controllers(dtype):
+    """Every controller on both presets, the plant delays off whole ticks (so the exact and
+    interpolated reads differ), circles and figure-∞s mixed."""
+    veh = [dcjax.intel_aero(dtype=dtype), dcjax.crazyflie(dtype=dtype),
+           dcjax.intel_aero(position_delay=0.013, mixer_delay=0.0035, motor_gain=40.0,
+                            dtype=dtype),
+           dcjax.crazyflie(position_delay=0.0071, mixer_delay=0.0117, dtype=dtype)]
+    paths = [dcjax.circle(dtype=dtype), dcjax.figure_eight(dtype=dtype)]
+    groups = {}
+    for i, v in enumerate(veh):
+        items = [(v, dcjax.controller(c, v, dtype=dtype), paths[(i + k) % 2])
+                 for k, c in enumerate(dcjax.CONTROLLER_NAMES)]
+        groups.setdefault(v.name, []).extend(items)
+    return [tuple(stack(list(col)) for col in zip(*items)) for items in groups.values()]
+
+
+def test_numba_baseline_matches_dcjax_in_float64():
+    """Both presets in the exact semantics; the interpolated reads on the Crazyflie (whose
+    delays here are off whole ticks on both lines)."""
+    nb = _numba_baseline()
+    intel, crazyflie = _all_controllers(np.float64)   # one batch per preset (its loop rates)
+    for delay_read, args in (("exact", intel), ("exact", crazyflie),
+                             ("interpolate", crazyflie)):
+        cfg = SimConfig(duration=0.6, dtype="float64", delay_read=delay_read)
+        m = rollout_batch(*args, config=cfg)
+        rmse, max_err, diverged_at = nb.rollout_batch(*args, cfg)
+        np.testing.assert_allclose(rmse, np.asarray(m.rmse), rtol=BASELINE_RTOL)
+        np.testing.assert_allclose(max_err, np.asarray(m.max_err), rtol=BASELINE_RTOL)
+        np.testing.assert_array_equal(diverged_at, np.asarray(m.diverged_at))
+        assert np.all(np.asarray(m.rmse) > 1e-4), "the rollouts must track with visible error"
+
+
+def test_numba_float32_program_computes_in_float32():
+    """Every value in every function of the float32 program is float32 (no silent promotion of
+    a literal or an int), and it flies to float32 round-off of dcjax's float32 rollouts."""
+    nb = _numba_baseline()
+    cfg = SimConfig(duration=0.6)
+    args = _all_controllers(np.float32)[1]
+    rmse, _, _ = nb.rollout_batch(*args, cfg)
+    assert rmse.dtype == np.float32
+    np.testing.assert_allclose(rmse, np.asarray(rollout_batch(*args, config=cfg).rmse),
+                               rtol=1e-3)
+    simulate, helpers = nb.program("float32")
+    for fn in (simulate, *helpers):
+        for overload in fn.overloads.values():
+            wide = {k: str(t) for k, t in overload.fndesc.typemap.items() if "float64" in str(t)}
+            assert not wide, f"{fn.__name__} computes in float64: {wide}"
