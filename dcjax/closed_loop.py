@@ -22,16 +22,17 @@ from dcjax.clock import SimConfig, loop_structure, max_delay_ticks
 from dcjax.controllers import Controller
 from dcjax.delay import (arrival_ticks, delay_line_prefill, delay_line_push, delay_line_read,
                          split_delay)
-from dcjax.dynamics import INTEGRATORS, RigidBodyState
+from dcjax import lanes
+from dcjax.dynamics import LANE_INTEGRATORS, RigidBodyState, join_state, split_state
 from dcjax.flatness import flat_outputs
 from dcjax.mixer import MixerState, mix
 from dcjax.motors import switch_decays, switched_motor_response
 from dcjax.position import PositionState, position_control
 from dcjax.rate import RateState, rate_control
 from dcjax.rotation import matvec, rotation_to_quat
-from dcjax.trajectory import Trajectory, evaluate, position
+from dcjax.trajectory import Trajectory, evaluate
 from dcjax.vehicle import (GRAVITY, Vehicle, allocation_inverse, allocation_matrix,
-                           max_rotor_thrust, wrench_from_thrusts)
+                           max_rotor_thrust, wrench_lanes)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -230,30 +231,36 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
     loops = loop_structure(vehicle, config)
     dt, dt_mix, dt_pos = config.dt, loops.dt_mixer, loops.dt_position
     alloc_inv, eta_max, decays = consts.alloc_inv, consts.eta_max, consts.decays
-    integrate = INTEGRATORS[config.integrator]
+    integrate = LANE_INTEGRATORS[config.integrator]
     bound_sq = config.divergence_bound**2
+    # the per-step state lives in lanes (dcjax.lanes): contiguous per component under vmap
+    carry = dataclasses.replace(carry, body=split_state(carry.body), eta=lanes.split(carry.eta),
+                                motor_command=lanes.split(carry.motor_command))
+    path = [lanes.split(x) for x in (traj.center, traj.amplitude, traj.omega, traj.phase)]
 
     def physics_step(c: Carry, _):
         # The command in effect at this step's start is the one in effect at the last step's
         # end (carried, so one read per step); it matters only when a switch falls inside.
         u_start = c.motor_command
-        u_delayed = delay_line_read(c.motor_line, c.step, consts.delay_eta,
-                                    loops.steps_per_mixer)
+        u_delayed = lanes.split(delay_line_read(c.motor_line, c.step, consts.delay_eta,
+                                                loops.steps_per_mixer))
         # the mixer's command held over this step, before Δ_η (recorded only)
         sent = (delay_line_read(c.motor_line, c.step, (0, jnp.zeros((), dtype)),
                                 loops.steps_per_mixer) if record else None)
 
         def wrench_at(stage):
             eta = switched_motor_response(c.eta, u_start, u_delayed, decays[stage])
-            w = wrench_from_thrusts(vehicle, eta)
+            w = wrench_lanes(vehicle, eta)
             return w[0], w[1:]
 
         body = integrate(vehicle, c.body, wrench_at, dt)
         eta = switched_motor_response(c.eta, u_start, u_delayed, decays[2])
         step = c.step + 1
         t = step.astype(dtype) * dt
-        p_d = position(traj, t)
-        sq = jnp.sum((body.pos - p_d) ** 2)
+        # p_d(t) (trajectory.position) per lane
+        p_d = tuple(c0 + a * jnp.sin(w * t + ph) for c0, a, w, ph in zip(*path))
+        err = lanes.sub(body.pos, p_d)
+        sq = lanes.dot(err, err)
         bad = ~(sq <= bound_sq)        # also true for NaN
         diverged_at = jnp.where((c.diverged_at < 0) & bad, t, c.diverged_at)
         c = dataclasses.replace(c, body=body, eta=eta, motor_command=u_delayed,
@@ -261,16 +268,18 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
                                 max_sq=jnp.maximum(c.max_sq, sq), diverged_at=diverged_at,
                                 step=step)
         if record:
-            out = Trace(t=t, pos=body.pos, pos_d=p_d, vel=body.vel, quat=body.quat,
-                        omega_b=body.omega_b, eta=eta, u=u_delayed, command=sent)
+            arrays = join_state(body)
+            out = Trace(t=t, pos=arrays.pos, pos_d=lanes.join(p_d), vel=arrays.vel,
+                        quat=arrays.quat, omega_b=arrays.omega_b, eta=lanes.join(eta),
+                        u=lanes.join(u_delayed), command=sent)
         else:
             out = None
         return c, out
 
     def mixer_tick(c: Carry, _):
-        torque, rate_state = rate_control(vehicle, ctrl, c.command, c.body.omega_b, c.rate_state,
-                                          dt_mix)
-        u, mixer_state = mix(ctrl, c.command, c.body.quat, torque, alloc_inv, eta_max,
+        torque, rate_state = rate_control(vehicle, ctrl, c.command, lanes.join(c.body.omega_b),
+                                          c.rate_state, dt_mix)
+        u, mixer_state = mix(ctrl, c.command, lanes.join(c.body.quat), torque, alloc_inv, eta_max,
                              c.mixer_state, dt_mix)
         if excitation is not None:
             u = jnp.clip(u + excitation[c.step // loops.steps_per_mixer], 0.0, eta_max)
@@ -282,14 +291,14 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
     def attitude_tick(c: Carry, _):
         packet = delay_line_read(c.force_line, c.step // loops.steps_per_attitude,
                                  consts.delay_f, loops.attitudes_per_position)
-        c = dataclasses.replace(c, command=attitude_control(packet, c.body))
+        c = dataclasses.replace(c, command=attitude_control(packet, join_state(c.body)))
         return jax.lax.scan(mixer_tick, c, length=loops.mixers_per_attitude,
                             unroll=config.unroll_inner)
 
     def position_tick(c: Carry, _):
         t = c.step.astype(dtype) * dt
-        packet, position_state = position_control(vehicle, ctrl, evaluate(traj, t), c.body,
-                                                  c.position_state, dt_pos)
+        packet, position_state = position_control(vehicle, ctrl, evaluate(traj, t),
+                                                  join_state(c.body), c.position_state, dt_pos)
         line = delay_line_push(c.force_line, c.step // loops.steps_per_position, packet)
         c = dataclasses.replace(c, force_line=line, position_state=position_state)
         return jax.lax.scan(attitude_tick, c, length=loops.attitudes_per_position)
