@@ -212,7 +212,7 @@ def setup(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfi
         rate_state=RateState(integral=jnp.zeros(3, dtype),
                              prev_err=(1.0 - ctrl.use_flatness) * body0.omega_b),
         mixer_state=MixerState(prev_torque=wrench0[1:], torque_rate=jnp.zeros(3, dtype)),
-        command=attitude_control(history_f[0], body0),
+        command=lanes.join_tree(attitude_control(history_f[0], split_state(body0))),
         force_line=delay_line_prefill(history_f, cap_f),
         motor_line=motor_line,
         # in effect just before t = 0: the command one whole step older than the first read
@@ -235,7 +235,10 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
     bound_sq = config.divergence_bound**2
     # the per-step state lives in lanes (dcjax.lanes): contiguous per component under vmap
     carry = dataclasses.replace(carry, body=split_state(carry.body), eta=lanes.split(carry.eta),
-                                motor_command=lanes.split(carry.motor_command))
+                                motor_command=lanes.split(carry.motor_command),
+                                rate_state=lanes.split_tree(carry.rate_state),
+                                mixer_state=lanes.split_tree(carry.mixer_state),
+                                command=lanes.split_tree(carry.command))
     path = [lanes.split(x) for x in (traj.center, traj.amplitude, traj.omega, traj.phase)]
 
     def physics_step(c: Carry, _):
@@ -277,9 +280,9 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
         return c, out
 
     def mixer_tick(c: Carry, _):
-        torque, rate_state = rate_control(vehicle, ctrl, c.command, lanes.join(c.body.omega_b),
-                                          c.rate_state, dt_mix)
-        u, mixer_state = mix(ctrl, c.command, lanes.join(c.body.quat), torque, alloc_inv, eta_max,
+        torque, rate_state = rate_control(vehicle, ctrl, c.command, c.body.omega_b, c.rate_state,
+                                          dt_mix)
+        u, mixer_state = mix(ctrl, c.command, c.body.quat, torque, alloc_inv, eta_max,
                              c.mixer_state, dt_mix)
         if excitation is not None:
             u = jnp.clip(u + excitation[c.step // loops.steps_per_mixer], 0.0, eta_max)
@@ -291,7 +294,7 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
     def attitude_tick(c: Carry, _):
         packet = delay_line_read(c.force_line, c.step // loops.steps_per_attitude,
                                  consts.delay_f, loops.attitudes_per_position)
-        c = dataclasses.replace(c, command=attitude_control(packet, join_state(c.body)))
+        c = dataclasses.replace(c, command=attitude_control(packet, c.body))
         return jax.lax.scan(mixer_tick, c, length=loops.mixers_per_attitude,
                             unroll=config.unroll_inner)
 

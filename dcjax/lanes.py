@@ -12,6 +12,7 @@ which index the same way) and return lanes.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -23,6 +24,17 @@ def split(x) -> tuple:
 def join(v):
     """Lanes back to one array (components on the last axis)."""
     return jnp.stack(v, axis=-1)
+
+
+def split_tree(tree):
+    """Every vector leaf of a pytree split into lanes (scalar leaves stay)."""
+    return jax.tree.map(lambda x: split(x) if jnp.ndim(x) else x, tree)
+
+
+def join_tree(tree):
+    """The inverse of `split_tree`."""
+    return jax.tree.map(lambda x: join(x) if isinstance(x, tuple) else x, tree,
+                        is_leaf=lambda x: isinstance(x, tuple))
 
 
 def add(a, b) -> tuple:
@@ -81,3 +93,33 @@ def body_z_axis(q) -> tuple:
     """Third column of R(q), the body z axis in world coordinates."""
     w, x, y, z = q
     return (2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))
+
+
+def rotation_columns(q) -> tuple:
+    """The columns of R(q) (body -> world) as three 3-lane vectors."""
+    w, x, y, z = q
+    return ((1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)),
+            (2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)),
+            body_z_axis(q))
+
+
+def matvec(cols, v) -> tuple:
+    """M v for M given by its columns."""
+    out = scale(v[0], cols[0])
+    for c, vi in zip(cols[1:], v[1:]):
+        out = add(out, scale(vi, c))
+    return out
+
+
+def matvec_t(cols, v) -> tuple:
+    """Mᵀ v for M given by its columns."""
+    return tuple(dot(c, v) for c in cols)
+
+
+def attitude_error(rd_cols, r_cols, eps=1e-12):
+    """(q̃0, q̃v) of R̃ = R_dᵀR from both matrices' columns (R̃_ij = r_d,i · r_j); see
+    `rotation.attitude_error`."""
+    e = [[dot(a, b) for b in r_cols] for a in rd_cols]
+    q0 = 0.5 * jnp.sqrt(jnp.maximum(1.0 + e[0][0] + e[1][1] + e[2][2], 0.0) + eps)
+    vee = (0.5 * (e[2][1] - e[1][2]), 0.5 * (e[0][2] - e[2][0]), 0.5 * (e[1][0] - e[0][1]))
+    return q0, scale(1.0 / (2.0 * q0), vee)
