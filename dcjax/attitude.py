@@ -10,10 +10,10 @@ import dataclasses
 
 import jax
 
-from dcjax import lanes
 from dcjax.dynamics import RigidBodyState
-from dcjax.flatness import desired_axes
+from dcjax.flatness import desired_rotation
 from dcjax.position import unpack
+from dcjax.rotation import attitude_error, matvec_t, normalize, quat_to_rotation
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,16 +40,10 @@ jax.tree_util.register_dataclass(
 
 
 def attitude_control(packet, body: RigidBodyState) -> AttitudeCommand:
-    """One attitude tick: ẑ_d = f_d/|f_d| and ψ_d give R_d (5.15); q̃ from R̃ = R_dᵀR.
-
-    `body` and the returned command are in lanes (`dcjax.lanes`); the packet is an array.
-    """
+    """One attitude tick: ẑ_d = f_d/|f_d| and ψ_d give R_d (5.15); q̃ from R̃ = R_dᵀR."""
     f_d, force_rate, yaw_d, omega_d, omega_dot_d = unpack(packet)
-    f_d = lanes.split(f_d)
-    r_d = desired_axes(lanes.normalize(f_d), yaw_d)
-    r = lanes.rotation_columns(body.quat)
-    q0, qv = lanes.attitude_error(r_d, r)
-    # R̃ᵀx = Rᵀ(R_d x)
-    along = lambda x: lanes.matvec_t(r, lanes.matvec(r_d, lanes.split(x)))  # noqa: E731
-    return AttitudeCommand(force_d=f_d, force_rate=lanes.split(force_rate), err_q0=q0,
-                           err_qv=qv, omega_ff=along(omega_d), omega_dot_ff=along(omega_dot_d))
+    r_d = desired_rotation(normalize(f_d), yaw_d)
+    r_err, q0, qv = attitude_error(r_d, quat_to_rotation(body.quat))
+    return AttitudeCommand(force_d=f_d, force_rate=force_rate, err_q0=q0, err_qv=qv,
+                           omega_ff=matvec_t(r_err, omega_d),
+                           omega_dot_ff=matvec_t(r_err, omega_dot_d))

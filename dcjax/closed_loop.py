@@ -22,17 +22,16 @@ from dcjax.clock import SimConfig, loop_structure, max_delay_ticks
 from dcjax.controllers import Controller
 from dcjax.delay import (arrival_ticks, delay_line_prefill, delay_line_push, delay_line_read,
                          split_delay)
-from dcjax import lanes
-from dcjax.dynamics import LANE_INTEGRATORS, RigidBodyState, join_state, split_state
+from dcjax.dynamics import INTEGRATORS, RigidBodyState
 from dcjax.flatness import flat_outputs
 from dcjax.mixer import MixerState, mix
 from dcjax.motors import switch_decays, switched_motor_response
 from dcjax.position import PositionState, position_control
 from dcjax.rate import RateState, rate_control
 from dcjax.rotation import matvec, rotation_to_quat
-from dcjax.trajectory import Trajectory, evaluate
+from dcjax.trajectory import Trajectory, evaluate, position
 from dcjax.vehicle import (GRAVITY, Vehicle, allocation_inverse, allocation_matrix,
-                           max_rotor_thrust, wrench_lanes)
+                           max_rotor_thrust, wrench_from_thrusts)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,7 +211,7 @@ def setup(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfi
         rate_state=RateState(integral=jnp.zeros(3, dtype),
                              prev_err=(1.0 - ctrl.use_flatness) * body0.omega_b),
         mixer_state=MixerState(prev_torque=wrench0[1:], torque_rate=jnp.zeros(3, dtype)),
-        command=lanes.join_tree(attitude_control(history_f[0], split_state(body0))),
+        command=attitude_control(history_f[0], body0),
         force_line=delay_line_prefill(history_f, cap_f),
         motor_line=motor_line,
         # in effect just before t = 0: the command one whole step older than the first read
@@ -231,39 +230,30 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
     loops = loop_structure(vehicle, config)
     dt, dt_mix, dt_pos = config.dt, loops.dt_mixer, loops.dt_position
     alloc_inv, eta_max, decays = consts.alloc_inv, consts.eta_max, consts.decays
-    integrate = LANE_INTEGRATORS[config.integrator]
+    integrate = INTEGRATORS[config.integrator]
     bound_sq = config.divergence_bound**2
-    # the per-step state lives in lanes (dcjax.lanes): contiguous per component under vmap
-    carry = dataclasses.replace(carry, body=split_state(carry.body), eta=lanes.split(carry.eta),
-                                motor_command=lanes.split(carry.motor_command),
-                                rate_state=lanes.split_tree(carry.rate_state),
-                                mixer_state=lanes.split_tree(carry.mixer_state),
-                                command=lanes.split_tree(carry.command))
-    path = [lanes.split(x) for x in (traj.center, traj.amplitude, traj.omega, traj.phase)]
 
     def physics_step(c: Carry, _):
         # The command in effect at this step's start is the one in effect at the last step's
         # end (carried, so one read per step); it matters only when a switch falls inside.
         u_start = c.motor_command
-        u_delayed = lanes.split(delay_line_read(c.motor_line, c.step, consts.delay_eta,
-                                                loops.steps_per_mixer))
+        u_delayed = delay_line_read(c.motor_line, c.step, consts.delay_eta,
+                                    loops.steps_per_mixer)
         # the mixer's command held over this step, before Δ_η (recorded only)
         sent = (delay_line_read(c.motor_line, c.step, (0, jnp.zeros((), dtype)),
                                 loops.steps_per_mixer) if record else None)
 
         def wrench_at(stage):
             eta = switched_motor_response(c.eta, u_start, u_delayed, decays[stage])
-            w = wrench_lanes(vehicle, eta)
+            w = wrench_from_thrusts(vehicle, eta)
             return w[0], w[1:]
 
         body = integrate(vehicle, c.body, wrench_at, dt)
         eta = switched_motor_response(c.eta, u_start, u_delayed, decays[2])
         step = c.step + 1
         t = step.astype(dtype) * dt
-        # p_d(t) (trajectory.position) per lane
-        p_d = tuple(c0 + a * jnp.sin(w * t + ph) for c0, a, w, ph in zip(*path))
-        err = lanes.sub(body.pos, p_d)
-        sq = lanes.dot(err, err)
+        p_d = position(traj, t)
+        sq = jnp.sum((body.pos - p_d) ** 2)
         bad = ~(sq <= bound_sq)        # also true for NaN
         diverged_at = jnp.where((c.diverged_at < 0) & bad, t, c.diverged_at)
         c = dataclasses.replace(c, body=body, eta=eta, motor_command=u_delayed,
@@ -271,10 +261,8 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
                                 max_sq=jnp.maximum(c.max_sq, sq), diverged_at=diverged_at,
                                 step=step)
         if record:
-            arrays = join_state(body)
-            out = Trace(t=t, pos=arrays.pos, pos_d=lanes.join(p_d), vel=arrays.vel,
-                        quat=arrays.quat, omega_b=arrays.omega_b, eta=lanes.join(eta),
-                        u=lanes.join(u_delayed), command=sent)
+            out = Trace(t=t, pos=body.pos, pos_d=p_d, vel=body.vel, quat=body.quat,
+                        omega_b=body.omega_b, eta=eta, u=u_delayed, command=sent)
         else:
             out = None
         return c, out
@@ -300,8 +288,8 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
 
     def position_tick(c: Carry, _):
         t = c.step.astype(dtype) * dt
-        packet, position_state = position_control(vehicle, ctrl, evaluate(traj, t),
-                                                  join_state(c.body), c.position_state, dt_pos)
+        packet, position_state = position_control(vehicle, ctrl, evaluate(traj, t), c.body,
+                                                  c.position_state, dt_pos)
         line = delay_line_push(c.force_line, c.step // loops.steps_per_position, packet)
         c = dataclasses.replace(c, force_line=line, position_state=position_state)
         return jax.lax.scan(attitude_tick, c, length=loops.attitudes_per_position)

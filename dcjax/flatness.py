@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from dcjax import lanes
 from dcjax.rotation import dot, matmul_tn, safe_norm, vee
 from dcjax.trajectory import Reference
 from dcjax.vehicle import GRAVITY
@@ -31,11 +30,13 @@ def unit_vector_derivatives(w, dw, ddw):
     return u, du, ddu
 
 
-def desired_axes(z_d, yaw) -> tuple:
-    """The columns (x̂_d, ŷ_d, ẑ_d) of R_d (body -> world), in lanes, with body z along the unit
-    vector z_d (3 lanes) and heading yaw (rad), (5.15)."""
-    y_d = lanes.normalize(lanes.cross(z_d, (jnp.cos(yaw), jnp.sin(yaw), jnp.zeros_like(yaw))))
-    return lanes.cross(y_d, z_d), y_d, tuple(z_d)
+def desired_rotation(z_d, yaw):
+    """R_d (body -> world) with body z along unit vector z_d and heading yaw (rad), (5.15)."""
+    x_c = jnp.stack([jnp.cos(yaw), jnp.sin(yaw), jnp.zeros_like(yaw)])
+    y_d = jnp.cross(z_d, x_c)
+    y_d = y_d / safe_norm(y_d)
+    x_d = jnp.cross(y_d, z_d)
+    return jnp.stack([x_d, y_d, z_d], axis=1)
 
 
 def flat_outputs(ref: Reference):

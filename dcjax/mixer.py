@@ -10,9 +10,9 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from dcjax import lanes
 from dcjax.attitude import AttitudeCommand
 from dcjax.controllers import Controller, lead_times, lowpass_gain
+from dcjax.rotation import body_z_axis, dot, matvec
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,28 +29,28 @@ jax.tree_util.register_dataclass(MixerState, data_fields=["prev_torque", "torque
 
 def wrench_rate(ctrl: Controller, cmd: AttitudeCommand, body_z, torque, state: MixerState,
                 dt_mix):
-    """ẇ_d built from each part at the rate it really changes (docs/model.md §4), in lanes.
+    """ẇ_d built from each part at the rate it really changes (docs/model.md §4).
 
     Ṫ_d = ḟ̄·ẑ from the position loop's ḟ̄; τ̇ is the backward difference at the mixer rate,
     low-passed with ctrl.torque_rate_tau (default T_pos/2), because τ_d carries feed-forward
     held at the position rate and its raw difference is a pulse train that saturates the rotors.
     """
-    raw = lanes.scale(1.0 / dt_mix, lanes.sub(torque, state.prev_torque))
-    alpha = lowpass_gain(ctrl.torque_rate_tau, dt_mix)
-    torque_rate = lanes.add(state.torque_rate, lanes.scale(alpha, lanes.sub(raw, state.torque_rate)))
-    rate = (lanes.dot(cmd.force_rate, body_z), *torque_rate)
+    raw = (torque - state.prev_torque) / dt_mix
+    torque_rate = state.torque_rate + lowpass_gain(ctrl.torque_rate_tau, dt_mix) * (
+        raw - state.torque_rate)
+    thrust_rate = dot(cmd.force_rate, body_z)
+    rate = jnp.concatenate([thrust_rate[None], torque_rate])
     return rate, MixerState(prev_torque=torque, torque_rate=torque_rate)
 
 
 def mix(ctrl: Controller, cmd: AttitudeCommand, quat, torque, alloc_inv, eta_max,
         state: MixerState, dt_mix):
     """u = B⁻¹w_d + (Λ_η⁻¹ + Δ_η) B⁻¹ẇ_d, clipped to [0, η_max] per rotor (5.17); the lead is
-    switched off by ctrl.mixer_dc, leaving (5.20). quat, torque and the state are lanes.
-    Returns (u (4,) array, N; new state)."""
-    body_z = lanes.body_z_axis(quat)
-    wrench = (lanes.dot(cmd.force_d, body_z), *torque)
+    switched off by ctrl.mixer_dc, leaving (5.20). Returns (u (4,), N; new state)."""
+    body_z = body_z_axis(quat)
+    thrust = dot(cmd.force_d, body_z)
+    wrench = jnp.concatenate([thrust[None], torque])
     rate, state = wrench_rate(ctrl, cmd, body_z, torque, state, dt_mix)
     _, tau_eta = lead_times(ctrl)
-    lead = tuple(w + tau_eta * r for w, r in zip(wrench, rate))
-    u = tuple(lanes.dot(tuple(alloc_inv[i, k] for k in range(4)), lead) for i in range(4))
-    return jnp.clip(lanes.join(u), 0.0, eta_max), state
+    u = matvec(alloc_inv, wrench + tau_eta * rate)
+    return jnp.clip(u, 0.0, eta_max), state

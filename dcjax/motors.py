@@ -12,7 +12,6 @@ rollout (Δ_η is), so both decays are computed once per RK4 stage time.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 
@@ -28,8 +27,8 @@ def switch_decays(motor_gain, s, switch_at):
 
 
 def motor_response(eta, command, decay):
-    """Rotor thrusts (N, (4,) or 4 lanes) after time s with u′ held, where decay = e^{-λ_η s}."""
-    return jax.tree.map(lambda e, u: u + decay * (e - u), eta, command)
+    """Rotor thrusts (N, (4,)) after time s with u′ held, where decay = e^{-λ_η s}."""
+    return command + decay * (eta - command)
 
 
 def switched_motor_response(eta, u_start, u_end, decays):

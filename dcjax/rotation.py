@@ -103,10 +103,9 @@ def attitude_error(r_d, r):
 
     Uses q̃0 = sqrt(1 + tr R̃)/2 and vee(R̃ - R̃ᵀ)/2 = 2 q̃0 q̃v, which is branch-free and exact
     for every error below 180 degrees (where q̃0 = 0 and the error axis is undefined anyway).
-    Computed by `lanes.attitude_error` (the closed loop's form) on the matrices' columns.
     """
-    from dcjax import lanes
-
-    columns = lambda m: tuple(lanes.split(m[:, i]) for i in range(3))  # noqa: E731
-    q0, qv = lanes.attitude_error(columns(r_d), columns(r), _EPS)
-    return matmul_tn(r_d, r), q0, lanes.join(qv)
+    r_err = matmul_tn(r_d, r)
+    tr = r_err[0, 0] + r_err[1, 1] + r_err[2, 2]
+    q0 = 0.5 * jnp.sqrt(jnp.maximum(1.0 + tr, 0.0) + _EPS)
+    qv = vee(r_err) / (2.0 * q0)
+    return r_err, q0, qv

@@ -149,21 +149,16 @@ def allocation_matrix(vehicle: Vehicle):
     ])
 
 
-def wrench_lanes(vehicle: Vehicle, eta) -> tuple:
-    """w = B η (5.5) in closed form, (T, τx, τy, τz) from rotor thrusts η (4 lanes or (4,)), N.
+def wrench_from_thrusts(vehicle: Vehicle, eta):
+    """w = B η (5.5) in closed form, (T, τx, τy, τz) from rotor thrusts η (4,), N.
 
     Equal to `allocation_matrix(vehicle) @ eta`, written out because under vmap a batched 4x4
     matmul runs as many tiny GEMMs on XLA's CPU backend, and this runs at every RK4 stage.
     """
     d = vehicle.arm * (math.sqrt(2.0) / 2.0)
     e0, e1, e2, e3 = eta[0], eta[1], eta[2], eta[3]
-    return (e0 + e1 + e2 + e3, d * (e0 + e1 - e2 - e3), d * (-e0 + e1 + e2 - e3),
-            vehicle.kappa * (e0 - e1 + e2 - e3))
-
-
-def wrench_from_thrusts(vehicle: Vehicle, eta):
-    """`wrench_lanes` as one (4,) array."""
-    return jnp.stack(wrench_lanes(vehicle, eta))
+    return jnp.stack([e0 + e1 + e2 + e3, d * (e0 + e1 - e2 - e3), d * (-e0 + e1 + e2 - e3),
+                      vehicle.kappa * (e0 - e1 + e2 - e3)])
 
 
 def allocation_inverse(vehicle: Vehicle):
