@@ -63,8 +63,8 @@ def initial_state(vehicles, ctrls, trajs, config: SimConfig):
     """NumPy copies of dcjax's initial carry and constants for a stacked batch."""
     import jax
 
-    (v, c, t), carry, consts = jax.vmap(lambda a, b, d: setup(a, b, d, config))(
-        vehicles, ctrls, trajs)
+    (v, c, t), carry, consts = jax.jit(jax.vmap(lambda a, b, d: setup(a, b, d, config)))(
+        vehicles, ctrls, trajs)   # compiled: op-by-op vmap of the setup takes ~10 s
     to_np = lambda tree: jax.tree.map(lambda x: np.array(x, np.float64), tree)  # noqa: E731
     return to_np(v), to_np(c), to_np(t), to_np(carry), to_np(consts)
 
