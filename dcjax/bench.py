@@ -81,7 +81,7 @@ def bench_forward(batch, dtype, config, repeats, warmup, progress=print, vehicle
     """One compiled program per (batch, dtype); every controller reuses it (same structure)."""
     devices = _devices(batch)
     n_dev = len(devices)
-    fn, sharding = runner.rollout_program(config, False, devices)
+    fn, sharding = runner.program_for(config, False, devices, batch)
     args = jax.device_put(_inputs(batch, dtype, vehicle=vehicle), sharding)
     t0 = time.perf_counter()
     compiled = fn.lower(*args).compile()
@@ -149,7 +149,7 @@ def bench_compile_all(config, vehicle=None):
     veh = vehicle or crazyflie()
     args = (stack([veh] * 5), stack([controller(c, veh) for c in CONTROLLER_NAMES]),
             stack([figure_eight()] * 5))
-    fn, _ = runner.rollout_program(config, False, _devices(5))
+    fn, _ = runner.program_for(config, False, _devices(5), 5)
     t0 = time.perf_counter()
     fn.lower(*args).compile()
     return time.perf_counter() - t0
@@ -254,7 +254,7 @@ def bench_step_sizes(batch, progress=print, vehicle=None, repeats=2):
         cfg = SimConfig(duration=DURATION, dt=dt)
         rmse[dt] = np.concatenate([runner.run_batch(*args, cfg).rmse for args in standard])
         devices = _devices(batch)
-        fn, sharding = runner.rollout_program(cfg, False, devices)
+        fn, sharding = runner.program_for(cfg, False, devices, batch)
         args = jax.device_put(_inputs(batch, jnp.float32, "comb_dc", vehicle), sharding)
         compiled = fn.lower(*args).compile()
         times = _time(compiled, args, repeats)
@@ -345,6 +345,7 @@ def run_bench(quick: bool = False, out_file: str = "results/bench.json", progres
     speedups = speedup_over_baselines(records, baselines)
     result = {
         "provenance": provenance({"quick": quick, "vehicle": vehicle_label}, "bench"),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "vehicle": vehicle_label, "trajectory": "figure8", "duration_s": DURATION, "dt_s": 1e-3,
         "quick": quick, "results": records, "compile_all_controllers_s": compile_all,
         "step_sizes": step_sizes,

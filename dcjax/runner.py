@@ -70,13 +70,47 @@ def sharded_jit(fn, batched: tuple[bool, ...], devices=None, replicated_out: boo
                    out_shardings=repl if replicated_out else shard)
 
 
+# XLA's CPU backend hands small batched dots and reductions to YNNPACK, one library call each.
+# Measured on the Crazyflie's Comb. DC over 2 devices (README "Performance"): with those fusions
+# off the forward rate is +11% at 512 rollouts per device and +30% at 2048 and 8192, but -28% at
+# 128. So programs for large per-device batches turn them off.
+YNN_OFF = {"xla_cpu_experimental_ynn_fusion_type": ""}
+YNN_OFF_FROM = 512
+
+
 @functools.lru_cache(maxsize=None)
-def rollout_program(config: SimConfig, trace: bool, devices: tuple):
+def _accepts(options: tuple) -> bool:
+    """Whether this jaxlib's compiler knows these options (older ones do not: then none)."""
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=dict(options)).lower(1.0).compile()
+        return True
+    except Exception:  # noqa: BLE001 - "No such compile option" on older jaxlibs
+        return False
+
+
+def compiler_options(per_device_batch: int, devices) -> dict | None:
+    """XLA options for a program flying `per_device_batch` rollouts on each of `devices`."""
+    if per_device_batch < YNN_OFF_FROM or any(d.platform != "cpu" for d in devices):
+        return None
+    return YNN_OFF if _accepts(tuple(YNN_OFF.items())) else None
+
+
+@functools.lru_cache(maxsize=None)
+def rollout_program(config: SimConfig, trace: bool, devices: tuple, large: bool = False):
     """jit(vmap(rollout)) for `config`, inputs and outputs sharded over `devices` (cached, so a
-    new batch of the same shape never compiles again)."""
+    new batch of the same shape never compiles again). `large`: compiled for at least
+    YNN_OFF_FROM rollouts per device (see `compiler_options`)."""
     fn = functools.partial(rollout_trace if trace else rollout, config=config)
     shard, _ = batch_sharding(devices)
-    return jax.jit(jax.vmap(fn), in_shardings=shard, out_shardings=shard), shard
+    options = compiler_options(YNN_OFF_FROM if large else 0, devices)
+    return jax.jit(jax.vmap(fn), in_shardings=shard, out_shardings=shard,
+                   compiler_options=options), shard
+
+
+def program_for(config: SimConfig, trace: bool, devices: tuple, size: int):
+    """`rollout_program` for calls of `size` rollouts over `devices`."""
+    return rollout_program(config, trace, tuple(devices),
+                           size // len(devices) >= YNN_OFF_FROM)
 
 
 def run_batch(vehicles, ctrls, trajs, config: SimConfig = SimConfig(), *, trace: bool = False,
@@ -101,7 +135,7 @@ def run_batch(vehicles, ctrls, trajs, config: SimConfig = SimConfig(), *, trace:
     n = batch_size((vehicles, ctrls, trajs))
     chunk = n if chunk_size is None else max(1, int(chunk_size))
     size = padded_size(min(chunk, n), len(devices), pad_to)
-    program, shard = rollout_program(config, trace, devices)
+    program, shard = program_for(config, trace, devices, size)
     parts = []
     for start in range(0, n, chunk):
         rows = np.arange(start, min(start + chunk, n))

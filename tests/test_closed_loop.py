@@ -73,7 +73,7 @@ def test_new_delays_and_gains_do_not_recompile():
     n = 4
     cfg = SimConfig(duration=1.0)
     base = (stack([veh] * n), stack([controller("comb_dc", veh)] * n), stack([circle()] * n))
-    program, _ = runner.rollout_program(cfg, False, runner.devices_of())
+    program, _ = runner.program_for(cfg, False, runner.devices_of(), n)
     program.clear_cache()
     rollout_batch(*base, config=cfg)
     assert program._cache_size() == 1
@@ -84,6 +84,27 @@ def test_new_delays_and_gains_do_not_recompile():
     m = rollout_batch(vehicles, ctrls, trajs, config=cfg)
     assert program._cache_size() == 1, "changing array leaves must not recompile"
     assert len(set(np.asarray(m.rmse).round(9).tolist())) == n, "the new values must take effect"
+
+
+def test_large_batch_programs_turn_ynnpack_fusions_off_and_fly_the_same_rollouts():
+    """From runner.YNN_OFF_FROM rollouts per device the program is compiled without XLA's
+    YNNPACK library fusions (faster there, README "Performance"); it must fly the same
+    rollouts, and the option must really reach the compiler."""
+    veh = crazyflie()
+    devices = runner.devices_of()
+    n = runner.YNN_OFF_FROM * len(devices)
+    args = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape),
+                        (veh, controller("comb_dc", veh), figure_eight()))
+    cfg = SimConfig(duration=0.2)
+    small, shard = runner.rollout_program(cfg, False, devices, False)
+    large, _ = runner.program_for(cfg, False, devices, n)
+    assert large is not small
+    args = jax.device_put(args, shard)
+    texts = [p.lower(*args).compile().as_text() for p in (small, large)]
+    assert "__ynn_fusion" in texts[0] and "__ynn_fusion" not in texts[1]
+    np.testing.assert_allclose(np.asarray(large(*args).rmse), np.asarray(small(*args).rmse),
+                               rtol=1e-5)
+    assert runner.compiler_options(runner.YNN_OFF_FROM - 1, devices) is None
 
 
 def test_float32_rollout_stays_float32_with_x64_enabled():
