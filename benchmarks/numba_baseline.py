@@ -443,8 +443,12 @@ def pack(vehicles, ctrls, trajs, config):
                  p.force_rate, r.integral, r.prev_err, m.prev_torque, m.torque_rate,
                  cmd.force_d, cmd.force_rate, np_(cmd.err_q0)[:, None], cmd.err_qv,
                  cmd.omega_ff, cmd.omega_dot_ff, carry.motor_command)
-    assert vrow.shape[1] == V_WIDTH and crow.shape[1] == C_WIDTH and srow.shape[1] == S_WIDTH
-    assert trow.shape[1] == T_WIDTH
+    widths = {"vehicle": (vrow, V_WIDTH), "controller": (crow, C_WIDTH),
+              "trajectory": (trow, T_WIDTH), "state": (srow, S_WIDTH)}
+    for name, (rows, width) in widths.items():
+        if rows.shape[1] != width:     # the row layout above and dcjax's pytrees disagree
+            raise RuntimeError(f"numba baseline: the {name} row has {rows.shape[1]} columns, "
+                               f"its layout {width}")
     dtype = config.dtype
     f_line = np_(carry.force_line)
     # the packet's ψ_d slot padded to a 3-vector (15 wide), so the write is five 3-vectors

@@ -92,6 +92,8 @@ def test_large_batch_programs_turn_ynnpack_fusions_off_and_fly_the_same_rollouts
     rollouts, and the option must really reach the compiler."""
     veh = crazyflie()
     devices = runner.devices_of()
+    if runner.compiler_options(runner.YNN_OFF_FROM, devices) is None:
+        pytest.skip("this jaxlib's compiler has no YNNPACK fusion option")
     n = runner.YNN_OFF_FROM * len(devices)
     args = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape),
                         (veh, controller("comb_dc", veh), figure_eight()))
