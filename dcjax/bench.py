@@ -312,7 +312,7 @@ def speedup_over_baselines(records, baselines) -> dict:
 def run_bench(quick: bool = False, out_file: str = "results/bench.json", progress=print,
               vehicle=None, vehicle_label: str = "crazyflie") -> dict:
     """The whole suite (quick: forward float32 at batch 4096 for every controller, compile time
-    and the baselines, in under a minute on 2 cores), flown by `vehicle` (default the
+    and the baselines, in about a minute on 2 cores), flown by `vehicle` (default the
     Crazyflie preset)."""
     config = SimConfig(duration=DURATION)
     t_start = time.perf_counter()
