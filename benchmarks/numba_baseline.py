@@ -20,7 +20,6 @@ numba is an optional dependency (`pip install -e ".[bench]"`).
 from __future__ import annotations
 
 import argparse
-import functools
 import math
 import time
 
@@ -404,25 +403,17 @@ def _rows(*parts):
     return np.concatenate([np.asarray(p).reshape(p.shape[0], -1) for p in parts], axis=1)
 
 
-@functools.lru_cache(maxsize=None)
-def _batched_setup(config):
-    import jax
-
-    from dcjax.closed_loop import setup
-
-    return jax.jit(jax.vmap(lambda a, b, d: setup(a, b, d, config)))
-
-
 def pack(vehicles, ctrls, trajs, config):
     """The numba program's arguments for a stacked batch (the initial state from dcjax's setup,
     in the config's dtype). Returns a dict of NumPy arrays and ints (not timed)."""
     import jax
 
+    from dcjax.baseline_numpy import batched_setup
     from dcjax.clock import loop_structure
     from dcjax.controllers import lead_times, lowpass_gain
 
     loops = loop_structure(jax.tree.map(lambda x: x[0], vehicles), config)
-    (v, c, t), carry, consts = _batched_setup(config)(vehicles, ctrls, trajs)
+    (v, c, t), carry, consts = batched_setup(config)(vehicles, ctrls, trajs)
     tau_f, tau_eta = lead_times(c)
     alpha_f = lowpass_gain(c.force_rate_tau, loops.dt_position)
     alpha_t = lowpass_gain(c.torque_rate_tau, loops.dt_mixer)

@@ -13,6 +13,8 @@ from `dcjax.closed_loop.setup`. A test checks the RMSE against dcjax to 1e-5 in 
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from dcjax.clock import SimConfig, loop_structure
@@ -59,12 +61,20 @@ def _read(buf, tick, whole, frac, ratio):
     return (1 - frac)[:, None] * buf[rows, newer] + frac[:, None] * buf[rows, older]
 
 
+@functools.lru_cache(maxsize=None)
+def batched_setup(config: SimConfig):
+    """dcjax's `setup` vmapped over a batch and compiled once per config (op by op it takes
+    ~10 s); the NumPy and numba baselines both start from it."""
+    import jax
+
+    return jax.jit(jax.vmap(lambda a, b, d: setup(a, b, d, config)))
+
+
 def initial_state(vehicles, ctrls, trajs, config: SimConfig):
     """NumPy copies of dcjax's initial carry and constants for a stacked batch."""
     import jax
 
-    (v, c, t), carry, consts = jax.jit(jax.vmap(lambda a, b, d: setup(a, b, d, config)))(
-        vehicles, ctrls, trajs)   # compiled: op-by-op vmap of the setup takes ~10 s
+    (v, c, t), carry, consts = batched_setup(config)(vehicles, ctrls, trajs)
     to_np = lambda tree: jax.tree.map(lambda x: np.array(x, np.float64), tree)  # noqa: E731
     return to_np(v), to_np(c), to_np(t), to_np(carry), to_np(consts)
 
