@@ -38,12 +38,16 @@ WIDTH = {"mixer_delay": 1, "motor_gain": 1, "thrust_scale": 1, "inertia": 3}
 DELAY_UNIT = 0.01          # s: mixer_delay = θ · 10 ms
 TAU_UNIT = 0.05            # s: 1/λ_η = 50 ms · e^θ
 MODES = ("reverse", "forward")
+# "likelihood": Gaussian maximum likelihood with an unknown noise variance per channel, i.e. the
+# mean over channels of log NRMSE² (the concentrated likelihood); each channel counts by how
+# well the model can explain it. "nrmse": the plain mean of NRMSE², every channel equal.
+LOSSES = ("likelihood", "nrmse")
 GRID_BATCH = 8             # grid points evaluated together (memory ∝ this × the logs' length)
 TOP_KEYS = {"name", "vehicle", "format", "columns", "acc_unit", "motor_order", "free", "logs",
             "model", "fit"}
-MODEL_KEYS = {"window", "stride", "dt", "min_altitude", "skip", "command_map", "vbat_ref",
-              "max_delay"}
-FIT_KEYS = {"steps", "learning_rate", "mode", "grid"}
+MODEL_KEYS = {"window", "stride", "dt", "min_altitude", "skip", "command_hold", "command_map",
+              "vbat_ref", "max_delay"}
+FIT_KEYS = {"steps", "learning_rate", "mode", "loss", "grid"}
 NOTES = [
     "Sampling: NanoBench logs are 100 Hz rows aligned from onboard streams received at ~76-90 Hz "
     "(see each file's metadata row_counts), interpolated onto the Vicon clock. The 500 Hz mixer "
@@ -95,6 +99,7 @@ class IdentifySpec:
     steps: int
     learning_rate: float
     mode: str
+    loss: str
     grid_delay: np.ndarray
     grid_tau: np.ndarray
     raw: dict
@@ -161,7 +166,9 @@ def parse_identify(raw: dict, name: str = "identify", config_dir: str = ".") -> 
                                stride=num(model, "stride", 0.05, "model"),
                                dt=num(model, "dt", 1e-3, "model"),
                                min_altitude=num(model, "min_altitude", 0.2, "model"),
-                               skip=check_number("model.skip", model.get("skip", 1.0)))
+                               skip=check_number("model.skip", model.get("skip", 1.0)),
+                               command_hold=num(model, "command_hold",
+                                                1.0 / float(vehicle.mixer_hz), "model"))
     if windows.window < 2 * windows.dt:
         raise DcjaxError(f"model.window ({windows.window:g} s) must span at least two physics "
                          f"steps (dt = {windows.dt:g} s)")
@@ -180,6 +187,9 @@ def parse_identify(raw: dict, name: str = "identify", config_dir: str = ".") -> 
     mode = fit.get("mode", "reverse")
     if mode not in MODES:
         raise DcjaxError(f"fit.mode must be one of {list(MODES)}, got {show(mode)}")
+    loss = fit.get("loss", "likelihood")
+    if loss not in LOSSES:
+        raise DcjaxError(f"fit.loss must be one of {list(LOSSES)}, got {show(loss)}")
     grid = fit.get("grid", {})
     check_keys("fit.grid", grid, {"mixer_delay", "motor_time_constant"})
     grid_delay = parse_grid_axis("fit.grid.mixer_delay", grid.get(
@@ -197,7 +207,7 @@ def parse_identify(raw: dict, name: str = "identify", config_dir: str = ".") -> 
         max_delay=max_delay, steps=parse_int("fit.steps", fit.get("steps", 300), minimum=0),
         learning_rate=check_number("fit.learning_rate", fit.get("learning_rate", 0.05),
                                    positive=True),
-        mode=mode, grid_delay=grid_delay, grid_tau=grid_tau, raw=raw)
+        mode=mode, loss=loss, grid_delay=grid_delay, grid_tau=grid_tau, raw=raw)
 
 
 def load_identify(path: str) -> IdentifySpec:
@@ -255,7 +265,8 @@ def unpack(spec: IdentifySpec, theta, scale0):
         values[f] = theta[i:i + WIDTH[f]]
         i += WIDTH[f]
     v = spec.vehicle
-    delay = (jnp.clip(DELAY_UNIT * values["mixer_delay"][0], 0.0, spec.max_delay)
+    # |θ|: a delay reflected at 0 keeps its gradient (a clip would stall a step below 0)
+    delay = (jnp.minimum(DELAY_UNIT * jnp.abs(values["mixer_delay"][0]), spec.max_delay)
              if "mixer_delay" in values else v.mixer_delay)
     gain = (1.0 / (TAU_UNIT * jnp.exp(values["motor_gain"][0])) if "motor_gain" in values
             else v.motor_gain)
@@ -311,7 +322,10 @@ def make_programs(spec: IdentifySpec, steps_per_window: int):
 
     def loss(theta, data, norm, scale0):
         sq, n, _ = sums(theta, data, scale0)
-        return jnp.mean(jnp.sum(sq, axis=0) / (jnp.sum(n) * norm))
+        per_channel = jnp.sum(sq, axis=0) / (jnp.sum(n) * norm)    # NRMSE² per channel
+        if spec.loss == "likelihood":
+            return jnp.mean(jnp.log(per_channel))
+        return jnp.mean(per_channel)
 
     if spec.mode == "reverse":
         value_and_grad = jax.value_and_grad(loss)
@@ -377,6 +391,48 @@ def scale_of_plant(spec: IdentifySpec, vehicle: Vehicle) -> float:
         4.0 * full_command_thrust(spec))
 
 
+def grid_thetas(spec: IdentifySpec):
+    """The (Δ_η × 1/λ_η) grid: its two meshgrids and θ at each point (rest at base / hover)."""
+    dd, tt = np.meshgrid(spec.grid_delay, spec.grid_tau, indexing="ij")
+    return dd, tt, np.stack([theta_at(spec, d, t) for d, t in zip(dd.ravel(), tt.ravel())])
+
+
+def grid_program(loss_fn):
+    """The loss at many θ in one compiled call; lax.map in batches of GRID_BATCH bounds the
+    memory (a full vmap holds every grid point's rotor-thrust history at once)."""
+    return jax.jit(lambda th, d, n, s: jax.lax.map(lambda t: loss_fn(t, d, n, s), th,
+                                                   batch_size=GRID_BATCH))
+
+
+def fit_each(data_all: sysid.LogWindows, thetas, grid_loss, fit_fn, spec: IdentifySpec):
+    """Every stacked log fitted alone, each with its own normaliser and hover scale, from its
+    own best grid point (one grid call per log, then one fit vmapped over the logs).
+
+    Returns (θ per log, normaliser per log, hover scale per log)."""
+    n_logs = int(np.asarray(data_all.start).shape[0])
+    one = lambda i: jax.tree.map(lambda x: np.asarray(x)[i:i + 1], data_all)  # noqa: E731
+    norms = np.stack([channel_variance(one(i)) for i in range(n_logs)])
+    scales = np.array([hover_scale(spec, one(i)) for i in range(n_logs)])
+    singles = jax.tree.map(lambda x: x[:, None], data_all)
+    starts = np.stack([thetas[int(np.argmin(np.asarray(grid_loss(
+        jnp.asarray(thetas), jax.tree.map(lambda x: x[i], singles), norms[i], scales[i]))))]
+        for i in range(n_logs)])
+    per_theta, _ = jax.jit(jax.vmap(fit_fn))(
+        jnp.asarray(starts), singles, jnp.asarray(norms), jnp.asarray(scales))
+    return np.asarray(per_theta), norms, scales
+
+
+def identify_each(spec: IdentifySpec, logs: list) -> list:
+    """The estimates of each `FlightLog` fitted alone (no joint fit, nothing written): the
+    per-log part of `identify`, for logs of different plants (synthetic recovery checks)."""
+    windows = [sysid.cut_windows(log, spec.windows, spec.motor_order) for log in logs]
+    data = jax.tree.map(jnp.asarray, sysid.stack_windows(windows))
+    loss_fn, _, fit_fn, _ = make_programs(spec, max(sysid.window_steps(w) for w in windows))
+    per_theta, _, scales = fit_each(data, grid_thetas(spec)[2], grid_program(loss_fn), fit_fn,
+                                    spec)
+    return [estimates(spec, th, sc) for th, sc in zip(per_theta, scales)]
+
+
 def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
              loaded: tuple | None = None) -> dict:
     """Fit the config's logs; write identify.json, plant.toml and the plots when out_dir.
@@ -405,13 +461,10 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
         f"windows; free {list(spec.free)}")
 
     # 1. the loss surface, one batched call over the grid
-    dd, tt = np.meshgrid(spec.grid_delay, spec.grid_tau, indexing="ij")
-    thetas = np.stack([theta_at(spec, d, t) for d, t in zip(dd.ravel(), tt.ravel())])
-    # one compiled call; lax.map in batches of GRID_BATCH bounds the memory (a full vmap holds
-    # every grid point's rotor-thrust history at once)
-    surface = np.asarray(jax.jit(lambda th, d, n, s: jax.lax.map(
-        lambda t: loss_fn(t, d, n, s), th, batch_size=GRID_BATCH))(
-        jnp.asarray(thetas), data_train, norm_train, scale0)).reshape(dd.shape)
+    dd, tt, thetas = grid_thetas(spec)
+    grid_loss = grid_program(loss_fn)
+    surface = np.asarray(grid_loss(jnp.asarray(thetas), data_train, norm_train,
+                                   scale0)).reshape(dd.shape)
     if not np.all(np.isfinite(surface)):
         raise DcjaxError("the loss is not finite on part of the grid: check the logs' units")
     i_best = np.unravel_index(np.argmin(surface), surface.shape)
@@ -427,15 +480,8 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
     joint = estimates(spec, theta, scale0)
     say("  joint fit: " + ", ".join(f"{k} {_fmt(v)}" for k, v in joint.items()))
 
-    # 3. every log alone, vmapped over logs (each with its own normaliser and hover scale)
-    singles = jax.tree.map(lambda x: x[:, None], data_all)
-    norms = np.stack([channel_variance(jax.tree.map(lambda x: np.asarray(x)[i:i + 1], data_all))
-                      for i in range(len(all_w))])
-    scales = np.array([hover_scale(spec, jax.tree.map(lambda x: np.asarray(x)[i:i + 1], data_all))
-                       for i in range(len(all_w))])
-    per_theta, _ = jax.jit(jax.vmap(fit_fn, in_axes=(None, 0, 0, 0)))(
-        jnp.asarray(theta0), singles, jnp.asarray(norms), jnp.asarray(scales))
-    per_theta = np.asarray(per_theta)
+    # 3. every log alone
+    per_theta, norms, scales = fit_each(data_all, thetas, grid_loss, fit_fn, spec)
 
     entries = list(spec.train) + list(spec.test)
     sets = ["train"] * n_train + ["test"] * len(test_w)
@@ -464,7 +510,9 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
         "loss": {"grid_best": float(surface[i_best]), "final": float(np.asarray(history)[-1])
                  if spec.steps else None},
         "model": {"window_s": spec.windows.window, "stride_s": spec.windows.stride,
-                  "dt_s": spec.windows.dt, "command_map": spec.command_map,
+                  "dt_s": spec.windows.dt, "command_hold_s": spec.windows.command_hold,
+                  "command_shift_s": sysid.command_shift(spec.windows), "loss": spec.loss,
+                  "command_map": spec.command_map,
                   "command_map_source": sysid.COMMAND_MAPS[spec.command_map]["source"],
                   "vbat_ref_V": spec.cmap.vbat_ref, "motor_order": list(spec.motor_order),
                   "thrust_scale_at_hover": scale0, "gradient_mode": spec.mode,

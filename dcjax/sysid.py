@@ -176,6 +176,18 @@ class WindowSpec:
     dt: float = 1e-3
     min_altitude: float = 0.2
     skip: float = 1.0
+    command_hold: float = 0.0
+
+
+def command_shift(spec: WindowSpec) -> float:
+    """How far (s) the logged commands are moved later on the physics grid.
+
+    A logged sample is the command the mixer holds for `command_hold` (1/mixer_hz) from its
+    time stamp, so its value is centred half a hold after it; on the grid it is held for one dt,
+    centred dt/2 after. Without the shift the model's command leads by (hold − dt)/2 (0.5 ms for
+    the Crazyflie's 500 Hz mixer on a 1 ms grid) and the fitted Δ_η absorbs it: measured on
+    synthetic logs, +0.35 to +1.0 ms of bias that the shift removes (docs/model.md §8)."""
+    return max(0.5 * (spec.command_hold - spec.dt), 0.0)
 
 
 def airborne_rows(log: FlightLog, spec: WindowSpec) -> tuple[int, int]:
@@ -202,7 +214,8 @@ def cut_windows(log: FlightLog, spec: WindowSpec, motor_order) -> LogWindows:
     k = int(np.floor((log.t[b - 1] - t0) / spec.dt)) + 1
     grid = t0 + spec.dt * np.arange(k)
     order = [i - 1 for i in motor_order]
-    command = np.stack([np.interp(grid, log.t, log.motors[:, j]) for j in order], axis=-1)
+    shifted = grid - command_shift(spec)
+    command = np.stack([np.interp(shifted, log.t, log.motors[:, j]) for j in order], axis=-1)
     vbat = np.interp(grid, log.t, log.vbat)
     starts, rows = [], []
     t = log.t[a]

@@ -18,7 +18,7 @@ from dcjax.clock import SimConfig, capacities_for_all
 from dcjax.closed_loop import rollout_trace
 from dcjax.controllers import controller, known_compensation
 from dcjax.errors import DcjaxError
-from dcjax.identify import identify, make_programs, parse_identify, theta_at
+from dcjax.identify import identify, identify_each, make_programs, parse_identify, theta_at
 from dcjax.synthetic import band_limited_noise, synthetic_log
 from dcjax.trajectory import figure_eight
 from dcjax.vehicle import crazyflie
@@ -116,34 +116,18 @@ def test_gradients_match_finite_differences_in_both_modes(synthetic_logs):
 @pytest.fixture(scope="module")
 def recovered(synthetic_logs):
     """Each synthetic log (100 Hz, gyro/acc noise, 1 ms timestamp jitter, whole PWM counts, a
-    draining battery) fitted alone: the per-log estimates of one identify call."""
-    spec = _spec([log.path for log in synthetic_logs])
-    return identify(spec, None, progress=False, loaded=(synthetic_logs, []))["per_log"]
+    draining battery) fitted alone, as `identify` fits its per-log estimates."""
+    return identify_each(_spec([log.path for log in synthetic_logs]), synthetic_logs)
 
 
-def test_identify_recovers_the_dead_time_and_thrust_scale(recovered):
-    """What the estimator achieves today over the grid of true plants: Δ_η within 1.5 ms and
-    the command map's scale within 10 % (the issue's 1 ms target is the strict xfail below)."""
-    for (delay, tau), rec in zip(TRUTHS, recovered):
-        est = rec["estimates"]
-        assert abs(est["mixer_delay"] - delay) < 1.5e-3, (delay, tau, est)
-        assert abs(est["thrust_scale"] / 0.7 - 1.0) < 0.10, (delay, tau, est)
-
-
-@pytest.mark.xfail(strict=True, reason="measured shortfall (issue 10): Δ_η is 1.1 ms off at "
-                   "Δ_η = 20 ms, 1/λ_η = 20 ms (within 1 ms at the other four plants)")
-def test_identify_recovers_the_dead_time_within_1_ms(recovered):
-    for (delay, tau), rec in zip(TRUTHS, recovered):
-        assert abs(rec["estimates"]["mixer_delay"] - delay) < 1e-3, (delay, tau, rec)
-
-
-@pytest.mark.xfail(strict=True, reason="measured shortfall (issue 10): 1/λ_η is off by 10-55 % "
-                   "at 3 of the 5 true plants (worst: Δ_η = 0, 1/λ_η = 80 ms, estimated ~120 ms "
-                   "with the delay pinned at its bound 0); see the README's identification notes")
-def test_identify_recovers_the_motor_time_constant_within_10_percent(recovered):
-    for (delay, tau), rec in zip(TRUTHS, recovered):
-        est = rec["estimates"]
+def test_identify_recovers_the_dead_time_motor_lag_and_thrust_scale(recovered):
+    """The issue's targets over the grid of true plants: Δ_η within 1 ms and 1/λ_η within 10 %
+    (measured: 0.52 ms and 9 %, both at Δ_η = 0-20 ms, 1/λ_η = 20 ms), and the command map's
+    scale within 3 % (measured 0.5 %)."""
+    for (delay, tau), est in zip(TRUTHS, recovered):
+        assert abs(est["mixer_delay"] - delay) < 1e-3, (delay, tau, est)
         assert abs(est["motor_time_constant"] / tau - 1.0) < 0.10, (delay, tau, est)
+        assert abs(est["thrust_scale"] / 0.7 - 1.0) < 0.03, (delay, tau, est)
 
 
 @pytest.mark.parametrize("raw, message", [
@@ -154,6 +138,8 @@ def test_identify_recovers_the_motor_time_constant_within_10_percent(recovered):
     ({"logs": {"train": []}}, "logs.train is empty"),
     ({"logs": {"train": [{"path": "x.csv", "until": 3}]}}, "until"),
     ({"logs": {"train": ["x.csv"]}, "fit": {"mode": "sideways"}}, "fit.mode"),
+    ({"logs": {"train": ["x.csv"]}, "fit": {"loss": "l1"}}, "fit.loss"),
+    ({"logs": {"train": ["x.csv"]}, "model": {"command_hold": -0.002}}, "model.command_hold"),
     ({"logs": {"train": ["x.csv"]}, "model": {"window": 0.001}}, "model.window"),
     ({"logs": {"train": ["x.csv"]}, "model": {"command_map": "linear"}}, "command_map"),
     ({"logs": {"train": ["x.csv"]}, "fit": {"grid": {"mixer_delay": [0.0, 0.2]}}}, "max_delay"),
