@@ -52,9 +52,13 @@ NOTES = [
     "Sampling: NanoBench logs are 100 Hz rows aligned from onboard streams received at ~76-90 Hz "
     "(see each file's metadata row_counts), interpolated onto the Vicon clock. The 500 Hz mixer "
     "command is seen only through these samples, so its content above ~40 Hz is aliased into "
-    "the band; the fit resolves a delay only through the phase of the 1-15 Hz response, and a "
-    "synthetic 100 Hz log of dcjax's own Comb. DC closed loop leaves a residual NRMSE of ~0.3 "
-    "at the true plant for this reason alone (tests/test_identify.py).",
+    "the band; the fit resolves a delay only through the phase of the 1-15 Hz response. On a "
+    "synthetic 100 Hz log of dcjax's own Comb. DC closed loop this alone leaves a gyro NRMSE of "
+    "0.45-0.7 at the true plant (acc z 0.03), which is why the default loss weights each channel "
+    "by its own fit (fit.loss = 'likelihood'; docs/model.md section 8).",
+    "Command timing: a logged command is held by the mixer for model.command_hold (default "
+    "1/mixer_hz) from its time stamp; the model moves the commands (hold - dt)/2 later so that "
+    "the fitted mixer_delay does not absorb the hold.",
     "Windows: each prediction is re-initialised from the measured rates every window (default "
     "50 ms). Longer windows accumulate the aliased command into a drift; at 200 ms the true "
     "plant was no longer the loss minimum on synthetic 100 Hz logs.",

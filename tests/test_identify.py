@@ -113,6 +113,24 @@ def test_gradients_match_finite_differences_in_both_modes(synthetic_logs):
     assert np.all(np.abs(fd) > 1e-4)        # every coordinate moves the loss
 
 
+def test_identification_loss_has_no_kink_at_a_whole_tick(synthetic_logs):
+    """The identification model reads Δ_η with exact arrival (a switch σ into the tick), so its
+    loss is smooth across whole ticks: the one-sided derivatives at Δ_η = 10 ms agree to 1e-3
+    relative (measured 7e-6; the closed loop's interpolated read jumps ~6 % there, issue 10).
+    scripts/identify_kinks.py also fits from 16 starts: all end at 10.03-10.06 ms."""
+    spec = _spec(["a"])
+    win = sysid.cut_windows(synthetic_logs[4], spec.windows, spec.motor_order)
+    data = jax.tree.map(lambda x: jnp.asarray(x)[None], win)
+    loss = make_programs(spec, sysid.window_steps(win))[0]
+    theta = jnp.asarray(theta_at(spec, 0.010, 0.045))
+    h = jnp.asarray([1e-7, 0.0, 0.0])
+    f0 = float(loss(theta, data, np.ones(4), 0.7))
+    left = (f0 - float(loss(theta - h, data, np.ones(4), 0.7))) / 1e-7
+    right = (float(loss(theta + h, data, np.ones(4), 0.7)) - f0) / 1e-7
+    assert abs(left) > 1e-2, left                 # the delay does move the loss here
+    assert abs(right - left) < 1e-3 * abs(left), (left, right)
+
+
 @pytest.fixture(scope="module")
 def recovered(synthetic_logs):
     """Each synthetic log (100 Hz, gyro/acc noise, 1 ms timestamp jitter, whole PWM counts, a
