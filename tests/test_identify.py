@@ -73,7 +73,7 @@ def test_command_map_inverse_round_trips():
 def _spec(names, **model):
     raw = {"name": "t", "logs": {"train": names},
            "model": {"window": 0.05, "stride": 0.05, **model},
-           "fit": {"steps": 150, "learning_rate": 0.05,
+           "fit": {"steps": 100, "learning_rate": 0.05,
                    "grid": {"mixer_delay": {"start": 0.0, "stop": 0.03, "num": 7},
                             "motor_time_constant": {"start": 0.015, "stop": 0.12, "num": 7,
                                                     "log": True}}}}

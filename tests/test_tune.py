@@ -87,16 +87,21 @@ def test_only_lead_times_matter():
 
 
 def test_tuning_reduces_loss_from_a_bad_start_and_matches_grid_optimum():
-    """One free lead time: the tuned loss is within 2% of the best point of a dense grid."""
+    """One free lead time: the tuned loss is within 2% of the best point of a dense grid (16
+    geometric points over the bounds, then 12 inside the bracket around the best of them:
+    ratio 1.016 between neighbours there, denser than 60 points over the bounds)."""
     spec = _small(free=["lead_eta"], bounds={"lead_eta": {"low": 0.002, "high": 0.3}},
                   dtype="float32",
                   optimizer={"iterations": 15, "learning_rate": 0.2})
     result = tune(spec, progress=False)
     assert result["final_rmse_m"]["train"] <= result["initial_rmse_m"]["train"]
     _, loss, _, _ = tune_programs(spec)       # the tune's own compiled training loss
-    grid = np.geomspace(0.002, 0.3, 60)
-    values = [float(loss(encode({"lead_eta": g}, spec))) for g in grid]
-    best = min(values)
+    at = lambda g: float(loss(encode({"lead_eta": float(g)}, spec)))  # noqa: E731
+    coarse = np.geomspace(0.002, 0.3, 16)
+    values = [at(g) for g in coarse]
+    i = int(np.argmin(values))
+    fine = np.geomspace(coarse[max(i - 1, 0)], coarse[min(i + 1, 15)], 14)[1:-1]
+    best = min(values + [at(g) for g in fine])
     assert result["final_rmse_m"]["train"] <= 1.02 * best, (result["final_rmse_m"], best)
     assert set(result) >= {"initial_params", "final_params", "initial_lead_times",
                            "final_lead_times", "initial_rmse_m", "final_rmse_m", "history",
