@@ -460,6 +460,14 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
     norm_train = channel_variance(jax.tree.map(np.asarray, data_train))
     scale0 = hover_scale(spec, jax.tree.map(np.asarray, data_train))
     loss_fn, sums_fn, fit_fn, _ = make_programs(spec, steps_pw)
+    stages, mark = {}, [time.perf_counter()]
+
+    def lap(name):           # wall seconds per stage (each ends in a host transfer: no async)
+        now = time.perf_counter()
+        stages[name] = now - mark[0]
+        mark[0] = now
+
+    lap("read_logs")
     say(f"identify {spec.name}: {n_train} train + {len(test_w)} test logs, "
         f"{int(np.asarray(stacked.mask).sum())} samples in {int(np.asarray(stacked.start).size)} "
         f"windows; free {list(spec.free)}")
@@ -473,6 +481,7 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
         raise DcjaxError("the loss is not finite on part of the grid: check the logs' units")
     i_best = np.unravel_index(np.argmin(surface), surface.shape)
     theta0 = thetas[np.argmin(surface.ravel())]
+    lap("grid")
     say(f"  grid {surface.size} points: best mixer_delay {dd[i_best] * 1e3:.1f} ms, "
         f"time constant {tt[i_best] * 1e3:.1f} ms, loss {surface[i_best]:.4f}")
 
@@ -482,10 +491,12 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
     if not np.all(np.isfinite(theta)):
         raise DcjaxError("the fit diverged (non-finite parameters): lower fit.learning_rate")
     joint = estimates(spec, theta, scale0)
+    lap("joint_fit")
     say("  joint fit: " + ", ".join(f"{k} {_fmt(v)}" for k, v in joint.items()))
 
     # 3. every log alone
     per_theta, norms, scales = fit_each(data_all, thetas, grid_loss, fit_fn, spec)
+    lap("per_log_fits")
 
     entries = list(spec.train) + list(spec.test)
     sets = ["train"] * n_train + ["test"] * len(test_w)
@@ -528,9 +539,12 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
     result["plant"] = {"thrust_to_weight": float(plant.thrust_to_weight),
                        "motor_gain": float(plant.motor_gain),
                        "mixer_delay": float(plant.mixer_delay)}
+    lap("evaluate")
     result["seconds"] = time.perf_counter() - t_start
+    result["stage_seconds"] = stages
     say(f"  train NRMSE {_fmt(result['train_nrmse'])}; test NRMSE {_fmt(result['test_nrmse'])} "
-        f"({result['seconds']:.1f} s)")
+        f"({result['seconds']:.1f} s: " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
+        + ")")
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
         atomic_write(os.path.join(out_dir, "identify.json"), json.dumps(result, indent=2) + "\n")

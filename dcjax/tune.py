@@ -325,10 +325,13 @@ def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
     `resume=True` continues it (bit-identically: the same iterates as an uninterrupted run).
     `stop_after` ends the run after that many iterations, as an interruption would (tests).
     """
-    nominal, train_loss, test_loss, step_fn = tune_programs(spec)
+    nominal, _, test_loss, step_fn = tune_programs(spec)
     optimizer = _optimizer(spec.optimizer)
+    # jitted once: run op by op, apply_if_finite's lax.cond is traced and compiled again at
+    # every iteration (15 compiles, ~0.2 s each, measured on a 15-iteration tune)
+    update = jax.jit(optimizer.update)
     start = initial_values(spec, nominal)
-    theta = encode(start, spec)
+    theta = np.asarray(encode(start, spec))
     state = optimizer.init(theta)
     history, t0 = [], time.perf_counter()
     best = (math.inf, theta)
@@ -349,7 +352,10 @@ def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
         if stop_after is not None and it - first >= stop_after:
             return None
         t_it = time.perf_counter()
-        value, grad = step_fn(theta)
+        # θ as a host array at every call: the start (NumPy) and the optimiser's iterates
+        # (device arrays) would otherwise be two cache entries, two traces and compiles of
+        # the step program
+        value, grad = step_fn(np.asarray(theta))
         value = float(value)
         if compile_s is None:
             compile_s = time.perf_counter() - t_it
@@ -359,8 +365,8 @@ def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
         values_now = {p: float(v) for p, v in decode(theta, spec).items()}
         history.append({"iteration": it, "loss_rmse_m": value if math.isfinite(value) else None,
                         "finite": finite, **values_now})
-        updates, state = optimizer.update(grad, state, theta)
-        theta = optax.apply_updates(theta, updates)
+        updates, state = update(grad, state, theta)
+        theta = np.asarray(optax.apply_updates(theta, updates))
         if state_path:
             _save_state(state_path, it, theta, state, history, best)
         if bar is not None:
@@ -368,7 +374,10 @@ def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
             bar.update(1)
     if bar is not None:
         bar.close()
-    final_value = float(train_loss(theta))   # the last step's iterate, not yet evaluated
+    # The training loss at the last iterate and at the start, from the step program's value:
+    # the same compiled program as every iteration (a separate loss program would be a second
+    # compile of the same rollouts, ~1/4 of a short tune's wall time).
+    final_value = float(step_fn(np.asarray(theta))[0])   # the last step's iterate, not yet evaluated
     if not math.isfinite(final_value) or final_value > best[0]:
         final_value, theta = best
     wall = time.perf_counter() - t0
@@ -376,8 +385,9 @@ def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
     # Raw Λ, Δ are reported with Δ at its known value: the true plant's for a single plant,
     # the nominal one for a robust tune over random plants.
     known = known_compensation(nominal, spec.plants[0]) if len(spec.plants) == 1 else nominal
-    initial_rmse = {"train": float(train_loss(encode(start, spec))),
-                    "test": float(test_loss(encode(start, spec)))}
+    theta_start = np.asarray(encode(start, spec))
+    initial_rmse = {"train": float(step_fn(theta_start)[0]),
+                    "test": float(test_loss(theta_start))}
     init_raw, init_leads = report_params(nominal, start, known)
     final_raw, final_leads = report_params(nominal, final_values, known)
     return {
@@ -389,7 +399,7 @@ def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
         "initial_params": init_raw, "final_params": final_raw,
         "initial_lead_times": init_leads, "final_lead_times": final_leads,
         "initial_rmse_m": initial_rmse,
-        "final_rmse_m": {"train": final_value, "test": float(test_loss(theta))},
+        "final_rmse_m": {"train": final_value, "test": float(test_loss(np.asarray(theta)))},
         "known_plant_rmse_m": known_plant_rmse(spec, nominal, initial_rmse),
         "history": history, "iterations": spec.optimizer["iterations"],
         "wall_s": wall, "first_iteration_s_including_compile": compile_s,

@@ -3,6 +3,7 @@
 import csv
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -25,6 +26,12 @@ from dcjax.sweep import load_sweep, parse_sweep, plan_chunks, run_sweep
 # amplifies to ~1e-5 relative in RMSE (measured 1.1e-5).
 SWEEP_RTOL = 1e-4
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# The suite's XLA flags (tests/conftest.py: the cheaper backend optimisation) with one device, for
+# the CLI subprocesses that must not see the suite's two.
+ONE_DEVICE_XLA_FLAGS = re.sub(r"--xla_force_host_platform_device_count=\d+", "",
+                              os.environ.get("XLA_FLAGS", "")) + \
+    " --xla_force_host_platform_device_count=1"
 
 SMALL = """
 name = "small"
@@ -108,7 +115,7 @@ def test_interrupted_sweep_resumes_without_loss_or_duplicates(tmp_path):
 def test_kill_minus_9_mid_sweep_then_resume_equals_uninterrupted(tmp_path):
     cfg = _write(tmp_path, SMALL.replace("duration = 1.0", "duration = 2.0")
                  .replace("chunk_size = 6", "chunk_size = 2"))
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    env = dict(os.environ, XLA_FLAGS=ONE_DEVICE_XLA_FLAGS)
     cmd = [sys.executable, "-m", "dcjax.cli", "--devices", "1", "--no-cache", "sweep", cfg,
            "--no-progress"]
     out_killed = str(tmp_path / "killed")
@@ -149,7 +156,7 @@ def _free_port():
 def test_two_processes_with_jax_distributed_equal_one_process(tmp_path):
     cfg = _write(tmp_path, SMALL.replace('vehicles = ["crazyflie", "intel_aero"]',
                                          'vehicles = ["crazyflie"]'))
-    base_env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    base_env = dict(os.environ, XLA_FLAGS=ONE_DEVICE_XLA_FLAGS)
     cmd = [sys.executable, "-m", "dcjax.cli", "--devices", "1", "sweep", cfg,
            "--no-progress"]
     single = subprocess.run(cmd + ["--out", str(tmp_path / "one")], env=base_env, cwd=REPO,

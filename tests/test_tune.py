@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from dcjax.controllers import controller
+from dcjax.errors import DcjaxError
 from dcjax.tune import (apply_params, compile_loss, decode, encode, load_tune, make_loss,
                         parse_tune, tune, tune_programs, value_and_grad)
 from dcjax.vehicle import PRESETS
@@ -86,14 +87,21 @@ def test_only_lead_times_matter():
     assert float(ra) == pytest.approx(float(rb), rel=SPLIT_RTOL)
 
 
-def test_tuning_reduces_loss_from_a_bad_start_and_matches_grid_optimum():
-    """One free lead time: the tuned loss is within 2% of the best point of a dense grid (16
-    geometric points over the bounds, then 12 inside the bracket around the best of them:
-    ratio 1.016 between neighbours there, denser than 60 points over the bounds)."""
+@pytest.fixture(scope="module")
+def lead_eta_tune(tmp_path_factory):
+    """One free lead time (float32), tuned from a bad start with its state file: one compiled
+    set of tune programs for the two tests below (tune_programs caches them per spec)."""
     spec = _small(free=["lead_eta"], bounds={"lead_eta": {"low": 0.002, "high": 0.3}},
-                  dtype="float32",
-                  optimizer={"iterations": 15, "learning_rate": 0.2})
-    result = tune(spec, progress=False)
+                  dtype="float32", optimizer={"iterations": 15, "learning_rate": 0.2})
+    state = str(tmp_path_factory.mktemp("tune") / "full.json")
+    return spec, tune(spec, progress=False, state_path=state)
+
+
+def test_tuning_reduces_loss_from_a_bad_start_and_matches_grid_optimum(lead_eta_tune):
+    """The tuned loss is within 2% of the best point of a dense grid (16 geometric points over
+    the bounds, then 12 inside the bracket around the best of them: ratio 1.016 between
+    neighbours there, denser than 60 points over the bounds)."""
+    spec, result = lead_eta_tune
     assert result["final_rmse_m"]["train"] <= result["initial_rmse_m"]["train"]
     _, loss, _, _ = tune_programs(spec)       # the tune's own compiled training loss
     at = lambda g: float(loss(encode({"lead_eta": float(g)}, spec)))  # noqa: E731
@@ -107,6 +115,20 @@ def test_tuning_reduces_loss_from_a_bad_start_and_matches_grid_optimum():
                            "final_lead_times", "initial_rmse_m", "final_rmse_m", "history",
                            "wall_s"}
     assert len(result["history"]) == 15
+
+
+def test_interrupted_tune_resumes_to_the_same_result(lead_eta_tune, tmp_path):
+    """Stopped after 2 of 15 iterations, refused without --resume, then resumed: the same
+    iterates as the uninterrupted run (bit-identical history and lead times)."""
+    spec, full = lead_eta_tune
+    state = str(tmp_path / "b.json")
+    assert tune(spec, progress=False, state_path=state, stop_after=2) is None
+    with pytest.raises(DcjaxError, match="--resume"):
+        tune(spec, progress=False, state_path=state)
+    resumed = tune(spec, progress=False, state_path=state, resume=True)
+    assert [h["loss_rmse_m"] for h in resumed["history"]] == \
+        [h["loss_rmse_m"] for h in full["history"]]
+    assert resumed["final_lead_times"] == full["final_lead_times"]
 
 
 def test_ready_tune_configs_parse():

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 import dcjax
 from dcjax import DcjaxError, SimConfig
 from dcjax.sweep import parse_sweep
-from dcjax.tune import parse_tune, tune
+from dcjax.tune import parse_tune
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CF = dict(mass=0.033, inertia=(1.57e-5, 1.66e-5, 2.93e-5), arm=0.046, kappa=0.006,
@@ -132,23 +132,6 @@ def test_cli_prints_the_message_without_traceback_and_exits_nonzero(tmp_path):
                              cwd=REPO, timeout=120)
     assert missing.returncode == 2 and "does not exist" in missing.stderr
     assert "Traceback" not in missing.stderr
-
-
-def test_interrupted_tune_resumes_to_the_same_result(tmp_path):
-    raw = {"vehicle": "crazyflie", "controller": "mixer_dc", "duration": 0.5,
-           "train": {"trajectories": ["figure8"], "size_scale": [0.6]},
-           "test": {"trajectories": ["circle"], "size_scale": [0.5]},
-           "optimizer": {"iterations": 4, "learning_rate": 0.1}}
-    spec = parse_tune(raw)
-    full = tune(spec, progress=False, state_path=str(tmp_path / "a.json"))
-    state = str(tmp_path / "b.json")
-    assert tune(spec, progress=False, state_path=state, stop_after=2) is None
-    with pytest.raises(DcjaxError, match="--resume"):
-        tune(spec, progress=False, state_path=state)
-    resumed = tune(spec, progress=False, state_path=state, resume=True)
-    assert [h["loss_rmse_m"] for h in resumed["history"]] == \
-        [h["loss_rmse_m"] for h in full["history"]]
-    assert resumed["final_lead_times"] == full["final_lead_times"]
 
 
 # Property-based: random valid inputs roll out finite or are flagged; invalid ones are refused.
