@@ -351,11 +351,28 @@ def make_programs(spec: IdentifySpec, steps_per_window: int):
     return jax.jit(loss), jax.jit(sums), jax.jit(fit), value_and_grad
 
 
-def nrmse(spec, sums_fn, theta, data, scale0, norm) -> dict:
-    """NRMSE per channel on stacked logs: sqrt(Σ r²/(n·var)) with var the set's variance."""
-    sq, n, _ = sums_fn(jnp.asarray(theta), data, scale0)
-    value = np.sqrt(np.asarray(jnp.sum(sq, axis=0)) / (float(jnp.sum(n)) * norm))
+def _nrmse_of(sq, n, idx, norm) -> dict:
+    """NRMSE per channel of the logs `idx`: sqrt(Σ r²/(n·var)) with var the normaliser."""
+    idx = np.asarray(idx)
+    value = np.sqrt(sq[idx].sum(axis=0) / (n[idx].sum() * norm))
     return {c: float(x) for c, x in zip(sysid.CHANNELS, value)}
+
+
+def score_logs(sums_fn, theta, data_all: sysid.LogWindows, scale0, n_train: int):
+    """NRMSE at θ of every stacked log, of the train logs and of the test logs (None if there
+    are none), each normalised by its own variance, from one evaluation of all logs.
+
+    Returns (per-log list, train dict, test dict or None)."""
+    sq, n, _ = (np.asarray(x) for x in sums_fn(jnp.asarray(theta), data_all, scale0))
+    host = jax.tree.map(np.asarray, data_all)
+    norm_of = lambda idx: channel_variance(  # noqa: E731
+        jax.tree.map(lambda x: x[np.asarray(idx)], host))
+    n_logs = sq.shape[0]
+    per_log = [_nrmse_of(sq, n, [i], norm_of([i])) for i in range(n_logs)]
+    train = list(range(n_train))
+    test = list(range(n_train, n_logs))
+    return (per_log, _nrmse_of(sq, n, train, norm_of(train)),
+            _nrmse_of(sq, n, test, norm_of(test)) if test else None)
 
 
 def hold_nrmse(data: sysid.LogWindows, norm) -> dict:
@@ -498,6 +515,7 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
     per_theta, norms, scales = fit_each(data_all, thetas, grid_loss, fit_fn, spec)
     lap("per_log_fits")
 
+    log_nrmse, train_nrmse, test_nrmse = score_logs(sums_fn, theta, data_all, scale0, n_train)
     entries = list(spec.train) + list(spec.test)
     sets = ["train"] * n_train + ["test"] * len(test_w)
     per_log = []
@@ -506,7 +524,7 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
         per_log.append({"log": e.label, "path": e.path, "set": s,
                         "windows": int(all_w[i].start.shape[0]),
                         "estimates": estimates(spec, per_theta[i], scales[i]),
-                        "nrmse": nrmse(spec, sums_fn, theta, one, scale0, norms[i]),
+                        "nrmse": log_nrmse[i],
                         "hold_nrmse": hold_nrmse(jax.tree.map(np.asarray, one), norms[i])})
     train_est = [p["estimates"] for p in per_log if p["set"] == "train"]
     result = {
@@ -516,11 +534,8 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
         "estimates": joint,
         "uncertainty": spread(train_est),
         "per_log": per_log,
-        "train_nrmse": nrmse(spec, sums_fn, theta, data_train, scale0, norm_train),
-        "test_nrmse": (nrmse(spec, sums_fn, theta, take(data_all, range(n_train, len(all_w))),
-                             scale0, channel_variance(jax.tree.map(
-                                 np.asarray, take(data_all, range(n_train, len(all_w))))))
-                       if test_w else None),
+        "train_nrmse": train_nrmse,
+        "test_nrmse": test_nrmse,
         "hold_nrmse": {"train": hold_nrmse(jax.tree.map(np.asarray, data_train), norm_train)},
         "loss": {"grid_best": float(surface[i_best]), "final": float(np.asarray(history)[-1])
                  if spec.steps else None},
@@ -611,24 +626,13 @@ def evaluate(spec: IdentifySpec, plant_path: str, out_dir: str | None,
     steps_pw = max(sysid.window_steps(w) for w in all_w)
     data = jax.tree.map(jnp.asarray, sysid.stack_windows(all_w))
     _, sums_fn, _, _ = make_programs(spec_p, steps_pw)
-    theta = np.zeros(1)
-    take = lambda idx: jax.tree.map(lambda x: x[np.asarray(idx)], data)  # noqa: E731
+    theta = np.zeros(1)           # the only free coordinate, log(scale / the plant's): 0
     n_train = len(train_w)
+    log_nrmse, train_nrmse, test_nrmse = score_logs(sums_fn, theta, data, scale, n_train)
     entries = list(spec.train) + list(spec.test)
-    per_log = []
-    for i, e in enumerate(entries):
-        one = take([i])
-        norm = channel_variance(jax.tree.map(np.asarray, one))
-        per_log.append({"log": e.label, "path": e.path, "set": "train" if i < n_train else "test",
-                        "nrmse": nrmse(spec_p, sums_fn, theta, one, scale, norm)})
-    sets = {}
-    for name, idx in (("train", range(n_train)), ("test", range(n_train, len(all_w)))):
-        if len(idx):
-            d = take(idx)
-            sets[f"{name}_nrmse"] = nrmse(spec_p, sums_fn, theta, d, scale,
-                                          channel_variance(jax.tree.map(np.asarray, d)))
-        else:
-            sets[f"{name}_nrmse"] = None
+    per_log = [{"log": e.label, "path": e.path, "set": "train" if i < n_train else "test",
+                "nrmse": log_nrmse[i]} for i, e in enumerate(entries)]
+    sets = {"train_nrmse": train_nrmse, "test_nrmse": test_nrmse}
     result = {"provenance": provenance(spec.raw, "identify --evaluate"), "plant": plant_path,
               "thrust_scale": scale, "mixer_delay": float(plant.mixer_delay),
               "motor_gain": float(plant.motor_gain), **sets, "per_log": per_log}
