@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from dcjax import sysid
+from dcjax import runner, sysid
 from dcjax.errors import DcjaxError, check_keys, check_number, show
 from dcjax.files import atomic_write, config_name, read_toml
 from dcjax.flightlog import FORMATS, load_log
@@ -418,29 +418,41 @@ def grid_thetas(spec: IdentifySpec):
     return dd, tt, np.stack([theta_at(spec, d, t) for d, t in zip(dd.ravel(), tt.ravel())])
 
 
+def _grid_losses(loss_fn):
+    """loss at many θ (G, P) → (G,); lax.map in batches of GRID_BATCH bounds the memory (a
+    full vmap holds every grid point's rotor-thrust history at once)."""
+    return lambda th, d, n, s: jax.lax.map(lambda t: loss_fn(t, d, n, s), th,
+                                           batch_size=GRID_BATCH)
+
+
 def grid_program(loss_fn):
-    """The loss at many θ in one compiled call; lax.map in batches of GRID_BATCH bounds the
-    memory (a full vmap holds every grid point's rotor-thrust history at once)."""
-    return jax.jit(lambda th, d, n, s: jax.lax.map(lambda t: loss_fn(t, d, n, s), th,
-                                                   batch_size=GRID_BATCH))
+    """The loss at many θ on one set of stacked logs, in one compiled call."""
+    return jax.jit(_grid_losses(loss_fn))
 
 
-def fit_each(data_all: sysid.LogWindows, thetas, grid_loss, fit_fn, spec: IdentifySpec):
+def fit_each(data_all: sysid.LogWindows, thetas, loss_fn, fit_fn, spec: IdentifySpec):
     """Every stacked log fitted alone, each with its own normaliser and hover scale, from its
-    own best grid point (one grid call per log, then one fit vmapped over the logs).
+    own best grid point: the grid, then the fit, each vmapped over the logs and sharded over
+    the local devices (the logs padded to a multiple of their count by repeating the last).
 
     Returns (θ per log, normaliser per log, hover scale per log)."""
     n_logs = int(np.asarray(data_all.start).shape[0])
-    one = lambda i: jax.tree.map(lambda x: np.asarray(x)[i:i + 1], data_all)  # noqa: E731
+    host = jax.tree.map(np.asarray, data_all)
+    one = lambda i: jax.tree.map(lambda x: x[i:i + 1], host)  # noqa: E731
     norms = np.stack([channel_variance(one(i)) for i in range(n_logs)])
     scales = np.array([hover_scale(spec, one(i)) for i in range(n_logs)])
-    singles = jax.tree.map(lambda x: x[:, None], data_all)
-    starts = np.stack([thetas[int(np.argmin(np.asarray(grid_loss(
-        jnp.asarray(thetas), jax.tree.map(lambda x: x[i], singles), norms[i], scales[i]))))]
-        for i in range(n_logs)])
-    per_theta, _ = jax.jit(jax.vmap(fit_fn))(
-        jnp.asarray(starts), singles, jnp.asarray(norms), jnp.asarray(scales))
-    return np.asarray(per_theta), norms, scales
+    n_dev = len(runner.devices_of())
+    size = runner.padded_size(n_logs, n_dev)
+    singles, norms_p, scales_p = runner.pad_rows(
+        (jax.tree.map(lambda x: x[:, None], host), norms, scales), size)
+    grids = runner.sharded_jit(jax.vmap(_grid_losses(loss_fn), in_axes=(None, 0, 0, 0)),
+                               (False, True, True, True), replicated_out=False)
+    surfaces = np.asarray(grids(jnp.asarray(thetas), singles, norms_p, scales_p))
+    starts = thetas[np.argmin(surfaces, axis=1)]
+    fits = runner.sharded_jit(jax.vmap(fit_fn), (True, True, True, True),
+                              replicated_out=False)
+    per_theta, _ = fits(jnp.asarray(starts), singles, norms_p, scales_p)
+    return np.asarray(per_theta)[:n_logs], norms, scales
 
 
 def identify_each(spec: IdentifySpec, logs: list) -> list:
@@ -449,8 +461,7 @@ def identify_each(spec: IdentifySpec, logs: list) -> list:
     windows = [sysid.cut_windows(log, spec.windows, spec.motor_order) for log in logs]
     data = jax.tree.map(jnp.asarray, sysid.stack_windows(windows))
     loss_fn, _, fit_fn, _ = make_programs(spec, max(sysid.window_steps(w) for w in windows))
-    per_theta, _, scales = fit_each(data, grid_thetas(spec)[2], grid_program(loss_fn), fit_fn,
-                                    spec)
+    per_theta, _, scales = fit_each(data, grid_thetas(spec)[2], loss_fn, fit_fn, spec)
     return [estimates(spec, th, sc) for th, sc in zip(per_theta, scales)]
 
 
@@ -512,7 +523,7 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
     say("  joint fit: " + ", ".join(f"{k} {_fmt(v)}" for k, v in joint.items()))
 
     # 3. every log alone
-    per_theta, norms, scales = fit_each(data_all, thetas, grid_loss, fit_fn, spec)
+    per_theta, norms, scales = fit_each(data_all, thetas, loss_fn, fit_fn, spec)
     lap("per_log_fits")
 
     log_nrmse, train_nrmse, test_nrmse = score_logs(sums_fn, theta, data_all, scale0, n_train)
