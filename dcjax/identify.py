@@ -472,6 +472,13 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
     loaded: optional (train, test) lists of `FlightLog`s used instead of reading the config's
     files (synthetic logs; the entries then only name them)."""
     t_start = time.perf_counter()
+    stages, mark = {}, [t_start]
+
+    def lap(name):           # wall seconds per stage (each ends in a host transfer: no async)
+        now = time.perf_counter()
+        stages[name] = now - mark[0]
+        mark[0] = now
+
     say = print if progress else (lambda *a, **k: None)
     if loaded is None:
         train_w, test_w = read_logs(spec, spec.train), read_logs(spec, spec.test)
@@ -488,13 +495,6 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
     norm_train = channel_variance(jax.tree.map(np.asarray, data_train))
     scale0 = hover_scale(spec, jax.tree.map(np.asarray, data_train))
     loss_fn, sums_fn, fit_fn, _ = make_programs(spec, steps_pw)
-    stages, mark = {}, [time.perf_counter()]
-
-    def lap(name):           # wall seconds per stage (each ends in a host transfer: no async)
-        now = time.perf_counter()
-        stages[name] = now - mark[0]
-        mark[0] = now
-
     lap("read_logs")
     say(f"identify {spec.name}: {n_train} train + {len(test_w)} test logs, "
         f"{int(np.asarray(stacked.mask).sum())} samples in {int(np.asarray(stacked.start).size)} "
