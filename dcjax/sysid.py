@@ -186,7 +186,7 @@ def command_shift(spec: WindowSpec) -> float:
     time stamp, so its value is centred half a hold after it; on the grid it is held for one dt,
     centred dt/2 after. Without the shift the model's command leads by (hold − dt)/2 (0.5 ms for
     the Crazyflie's 500 Hz mixer on a 1 ms grid) and the fitted Δ_η absorbs it: measured on
-    synthetic logs, +0.35 to +1.0 ms of bias that the shift removes (docs/model.md §8)."""
+    synthetic logs, +0.35 to +1.03 ms of bias at the plants with Δ_η > 0 (docs/model.md §8)."""
     return max(0.5 * (spec.command_hold - spec.dt), 0.0)
 
 
