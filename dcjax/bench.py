@@ -130,7 +130,11 @@ def bench_gradient(batch, mode, config, repeats, progress=print, vehicle=None):
     params = jnp.ones(4, cfg.jnp_dtype)
     devices = _devices(batch)                     # rollouts sharded, parameters replicated
     n_dev = len(devices)
-    fn = runner.sharded_jit(grad, (False, True, False, True), devices)
+    # forward mode: each rollout carries 4 tangents beside its primal (runner.compiler_options);
+    # reverse mode keeps XLA's default (not measured with the fusions off)
+    options = (runner.compiler_options(batch // n_dev * 5, devices) if mode == "grad_fwd"
+               else None)
+    fn = runner.sharded_jit(grad, (False, True, False, True), devices, compiler_options=options)
     args = (params, vehicles, ctrl, trajs)
     t0 = time.perf_counter()
     compiled = fn.lower(*args).compile()

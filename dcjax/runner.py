@@ -61,13 +61,15 @@ def batch_sharding(devices):
     return NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
 
 
-def sharded_jit(fn, batched: tuple[bool, ...], devices=None, replicated_out: bool = True):
+def sharded_jit(fn, batched: tuple[bool, ...], devices=None, replicated_out: bool = True,
+                compiler_options: dict | None = None):
     """jit `fn` with the leading axis of each argument flagged in `batched` sharded over the
     devices and the other arguments replicated (e.g. the parameters of a gradient). The batched
     arguments' length must be a multiple of the device count (see `padded_size`)."""
     shard, repl = batch_sharding(devices_of(devices))
     return jax.jit(fn, in_shardings=tuple(shard if b else repl for b in batched),
-                   out_shardings=repl if replicated_out else shard)
+                   out_shardings=repl if replicated_out else shard,
+                   compiler_options=compiler_options)
 
 
 # XLA's CPU backend hands small batched dots and reductions to YNNPACK, one library call each.
@@ -89,7 +91,13 @@ def _accepts(options: tuple) -> bool:
 
 
 def compiler_options(per_device_batch: int, devices) -> dict | None:
-    """XLA options for a program flying `per_device_batch` rollouts on each of `devices`."""
+    """XLA options for a program flying `per_device_batch` rollouts on each of `devices`.
+
+    A forward-mode gradient carries its tangents beside each rollout's primal, so pass
+    rollouts × (1 + tangents): Comb. DC's 4-parameter forward-mode gradient on 2 devices ran
+    faster with the fusions off in every pair measured: +28 % at batch 256 (640 per device
+    counted so) and +38 % at 4096 on 2 s flights, +5 % and +12 % at 256 on 10 s flights
+    (README "Performance", round 2)."""
     if per_device_batch < YNN_OFF_FROM or any(d.platform != "cpu" for d in devices):
         return None
     return YNN_OFF if _accepts(tuple(YNN_OFF.items())) else None
