@@ -29,8 +29,8 @@ def main(argv=None):
     import numpy as np
 
     from dcjax import sysid
-    from dcjax.identify import (channel_variance, estimates, hover_scale, make_programs,
-                                parse_identify, theta_at)
+    from dcjax.identify import (DELAY_UNIT, channel_variance, estimates, hover_scale,
+                                make_programs, parse_identify, theta_at)
     from dcjax.synthetic import synthetic_log
     from dcjax.vehicle import crazyflie
 
@@ -55,7 +55,7 @@ def main(argv=None):
         th[-1] = np.log(s / scale0)
         return jnp.asarray(th)
 
-    per_second = 1.0 / 0.01          # θ_delay is in units of 10 ms
+    per_second = 1.0 / DELAY_UNIT    # dL/dθ_delay → dL/dΔ_η
     profile = []
     for d in np.arange(0.009, 0.011 + 1e-9, 0.00025):
         value, grad = value_and_grad(theta(d), data, norm, scale0)

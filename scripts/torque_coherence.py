@@ -4,7 +4,7 @@
     python scripts/torque_coherence.py data/nanobench/B2_circle_*.csv
 
 For each log: the roll torque the logged motor commands imply (Förster's map at the battery
-voltage, left rotors minus right rotors, dcjax's rotor order) and the roll angular acceleration
+voltage, then the simulator's own allocation (5.5) in dcjax's rotor order) and the roll angular acceleration
 (the gyro's time derivative), over the airborne rows less 3 s after take-off and 1 s before the
 end; their magnitude-squared coherence (Welch, 2.56 s Hann segments, half overlap) averaged per
 frequency band, and the share of the command's power in each band. Aliasing of a 500 Hz
@@ -41,6 +41,9 @@ def main(argv=None):
     from dcjax.errors import DcjaxError
     from dcjax.flightlog import load_log
     from dcjax.sysid import COMMAND_MAPS, DEFAULT_VBAT_REF, NANOBENCH_MOTOR_ORDER, rotor_thrust
+    from dcjax.vehicle import allocation_matrix, crazyflie
+
+    roll_row = np.asarray(allocation_matrix(crazyflie()))[1]     # τx of the X-quad wrench (5.5)
 
     coh = {b: [] for b in BANDS}
     share = {b: [] for b in BANDS}
@@ -56,8 +59,7 @@ def main(argv=None):
         thrust = np.asarray(rotor_thrust(commands, log.vbat,
                                          COMMAND_MAPS["forster2015"]["coefficients"],
                                          DEFAULT_VBAT_REF, args.scale))
-        # rotors 1..4 at 45°, 135°, 225°, 315° (front left first): left = 1, 2; right = 3, 4
-        roll_cmd = thrust[:, 0] + thrust[:, 1] - thrust[:, 2] - thrust[:, 3]
+        roll_cmd = thrust @ roll_row
         roll_acc = np.gradient(log.gyro_b[:, 0], log.t)
         freq, c, sxx = coherence(roll_cmd[rows], roll_acc[rows], float(np.median(np.diff(log.t))))
         for lo, hi in BANDS:
