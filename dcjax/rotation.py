@@ -9,10 +9,13 @@ NORM_EPS = 1e-12
 
 
 # Small-vector algebra on arrays in one place, so its lowering is chosen (and measured) once.
-# Plain `@`/`jnp.dot` measured fastest under vmap on XLA's CPU backend (2x faster than unrolled
-# slice-and-add sums, 1.5x faster than jnp.sum reductions; README "Performance"); with the
-# delay-line dots gone (round 2) all three measured the same. The flatness map computes in
-# lanes instead (`dcjax.lanes`).
+# Under vmap on XLA's CPU backend `@` becomes a batched dot, run as one tiny matrix product per
+# rollout; in the forward-mode gradient its four tangents make it (batch, 4, 4) products, and
+# the mixer's B⁻¹ @ w alone took 16 % of the gradient's time. The matrix-vector products are
+# therefore a multiply and a sum, which fuse with their neighbours: the gradient +30-50 %, the
+# forward rate unchanged (README "Performance", ninth stop). `dot` and `matmul_tn` stay dots:
+# as sums or unrolled they slowed the gradient by 10-25 %. The flatness map computes in lanes
+# instead (`dcjax.lanes`).
 def dot(a, b):
     """a · b over the last axis."""
     return jnp.dot(a, b)
@@ -20,12 +23,12 @@ def dot(a, b):
 
 def matvec(m, x):
     """m @ x for a small matrix m (n, k) and vector x (k,)."""
-    return m @ x
+    return jnp.sum(m * x, axis=-1)
 
 
 def matvec_t(m, x):
     """mᵀ @ x for a small matrix m (k, n) and vector x (k,)."""
-    return m.T @ x
+    return jnp.sum(m * x[:, None], axis=0)
 
 
 def matmul_tn(a, b):
