@@ -310,6 +310,21 @@ def speedup_over_baselines(records, baselines) -> dict:
     return out
 
 
+def gradient_over_forward(records) -> dict:
+    """Each forward-mode gradient's rate over the forward rate of the same controller, batch and
+    dtype in the same run ("grad_fwd_<controller>_<dtype>_batch<batch>"; the issue's target is
+    >= 1/8 for Comb. DC at 4096). Rates count rollout-steps of the primal flight in both."""
+    forward = {(r["controller"], r["dtype"], r["batch"]): r["rollout_steps_per_s"]
+               for r in records if r["mode"] == "forward"}
+    out = {}
+    for r in records:
+        key = (r["controller"], r["dtype"], r["batch"])
+        if r["mode"] == "grad_fwd" and key in forward:
+            out[f"grad_fwd_{key[0]}_{key[1]}_batch{key[2]}"] = (r["rollout_steps_per_s"]
+                                                             / forward[key])
+    return out
+
+
 def run_bench(quick: bool = False, out_file: str = "results/bench.json", progress=print,
               vehicle=None, vehicle_label: str = "crazyflie") -> dict:
     """The whole suite (quick: forward float32 at batch 4096 for every controller, compile time
@@ -334,9 +349,12 @@ def run_bench(quick: bool = False, out_file: str = "results/bench.json", progres
             records += bench_forward(b, dt, cfg, repeats, warmup=not quick, progress=progress,
                                      vehicle=vehicle)
     if not quick:
-        for mode, batch in (("grad_fwd", 256), ("grad_rev", 256), ("grad_rev", 1024)):
+        for mode, batch in (("grad_fwd", 256), ("grad_fwd", 4096), ("grad_rev", 256),
+                            ("grad_rev", 1024)):
             records.append(bench_gradient(batch, mode, config, repeats=1, progress=progress,
                                           vehicle=vehicle))
+        for key, ratio in gradient_over_forward(records).items():
+            progress(f"  {key}: 1/{1 / ratio:.1f} of the forward rate")
     if quick:   # the batch-4096 program already flies all five (they differ only in leaves)
         compile_all = next(r["compile_s"] for r in records if r["mode"] == "forward")
     else:
@@ -357,6 +375,7 @@ def run_bench(quick: bool = False, out_file: str = "results/bench.json", progres
         "step_sizes": step_sizes,
         "baselines": baselines, "numba_skipped": numba_skipped,
         "speedup_over_baselines": speedups,
+        "gradient_over_forward": gradient_over_forward(records),
         "wall_s": time.perf_counter() - t_start,
     }
     os.makedirs(os.path.dirname(out_file) or ".", exist_ok=True)

@@ -122,3 +122,22 @@ def test_stage_costs_times_every_stage_at_its_rate_in_the_loop(tmp_path):
     assert {k: v["calls_per_physics_step"] for k, v in stages.items()} == pytest.approx(expected)
     assert all(np.isfinite(r["ns_per_call_best"]) and r["ns_per_call_best"] > 0
                for r in stages.values())
+
+
+def test_bench_reports_each_gradient_against_the_forward_rate_of_its_own_run():
+    """`bench.json`'s gradient_over_forward pairs each forward-mode gradient with the forward
+    program of the same controller, dtype and batch (the 1/8 target is read from it), and
+    leaves out gradients that have no such forward run and reverse-mode ones."""
+    from dcjax.bench import gradient_over_forward
+
+    def rec(mode, batch, rate, dtype="float32", ctrl="comb_dc"):
+        return {"mode": mode, "batch": batch, "rollout_steps_per_s": rate, "dtype": dtype,
+                "controller": ctrl}
+
+    records = [rec("forward", 256, 1.2e7), rec("forward", 4096, 1.6e7),
+               rec("forward", 4096, 9e6, ctrl="casc_pid"), rec("forward", 4096, 8e6, "float64"),
+               rec("grad_fwd", 256, 1.5e6), rec("grad_fwd", 4096, 2e6),
+               rec("grad_fwd", 1024, 2e6), rec("grad_rev", 256, 1e6)]
+    assert gradient_over_forward(records) == pytest.approx(
+        {"grad_fwd_comb_dc_float32_batch256": 1.5e6 / 1.2e7,
+         "grad_fwd_comb_dc_float32_batch4096": 2e6 / 1.6e7})
