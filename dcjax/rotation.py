@@ -14,7 +14,7 @@ NORM_EPS = 1e-12
 # the mixer's B⁻¹ @ w alone took 16 % of the gradient's time. The matrix-vector products are
 # therefore a multiply and a sum, which fuse with their neighbours: the gradient +30-50 %, the
 # forward rate no slower (README "Performance", ninth stop). `dot` and `matmul_tn` stay dots:
-# as sums or unrolled they slowed the gradient by 10-25 %. The flatness map computes in lanes
+# as sums or written out they slowed the gradient by 7-37 %. The flatness map computes in lanes
 # instead (`dcjax.lanes`).
 def dot(a, b):
     """a · b over the last axis."""
