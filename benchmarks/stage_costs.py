@@ -56,8 +56,7 @@ def _stages(vehicle, ctrl, traj, carry, consts, loops, dt):
                                                                      consts.decays[stage]))
             return w[0], w[1:]
 
-        b = rk4_step(vehicle, carry.body, wrench_at, dt)
-        return b
+        return rk4_step(vehicle, carry.body, wrench_at, dt)
 
     def tracking(k):
         return jnp.sum((position(traj, eps(k)) - carry.body.pos) ** 2)

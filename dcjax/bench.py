@@ -353,8 +353,9 @@ def run_bench(quick: bool = False, out_file: str = "results/bench.json", progres
                             ("grad_rev", 1024)):
             records.append(bench_gradient(batch, mode, config, repeats=1, progress=progress,
                                           vehicle=vehicle))
-        for key, ratio in gradient_over_forward(records).items():
-            progress(f"  {key}: 1/{1 / ratio:.1f} of the forward rate")
+    ratios = gradient_over_forward(records)
+    for key, ratio in ratios.items():
+        progress(f"  {key}: 1/{1 / ratio:.1f} of the forward rate")
     if quick:   # the batch-4096 program already flies all five (they differ only in leaves)
         compile_all = next(r["compile_s"] for r in records if r["mode"] == "forward")
     else:
@@ -375,7 +376,7 @@ def run_bench(quick: bool = False, out_file: str = "results/bench.json", progres
         "step_sizes": step_sizes,
         "baselines": baselines, "numba_skipped": numba_skipped,
         "speedup_over_baselines": speedups,
-        "gradient_over_forward": gradient_over_forward(records),
+        "gradient_over_forward": ratios,
         "wall_s": time.perf_counter() - t_start,
     }
     os.makedirs(os.path.dirname(out_file) or ".", exist_ok=True)

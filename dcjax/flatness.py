@@ -14,9 +14,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from dcjax.lanes import add, array, cross, dot, lanes, scale, sub
-from dcjax.lanes import safe_norm as lane_norm
-from dcjax.rotation import safe_norm
+from dcjax.lanes import add, array, cross, dot, lanes, safe_norm, scale, sub
+from dcjax.rotation import normalize
 from dcjax.trajectory import Reference
 from dcjax.vehicle import GRAVITY
 
@@ -26,7 +25,7 @@ def unit_vector_derivatives(w, dw, ddw):
 
     With n = |w|: ṅ = u·ẇ, u̇ = (ẇ - u ṅ)/n, n̈ = u̇·ẇ + u·ẅ, ü = (ẅ - 2 u̇ ṅ - u n̈)/n.
     """
-    n = lane_norm(w)
+    n = safe_norm(w)
     u = tuple(wi / n for wi in w)
     dn = dot(u, dw)
     du = tuple((dwi - ui * dn) / n for dwi, ui in zip(dw, u))
@@ -46,8 +45,7 @@ def skew_of_product(cols, dcols):
 def desired_rotation(z_d, yaw):
     """R_d (body -> world) with body z along unit vector z_d and heading yaw (rad), (5.15)."""
     x_c = jnp.stack([jnp.cos(yaw), jnp.sin(yaw), jnp.zeros_like(yaw)])
-    y_d = jnp.cross(z_d, x_c)
-    y_d = y_d / safe_norm(y_d)
+    y_d = normalize(jnp.cross(z_d, x_c))
     x_d = jnp.cross(y_d, z_d)
     return jnp.stack([x_d, y_d, z_d], axis=1)
 
@@ -77,4 +75,4 @@ def flat_outputs(ref: Reference):
     omega = skew_of_product((x, y, z), (dx, dy, dz))
     omega_dot = skew_of_product((x, y, z), (ddx, ddy, ddz))   # the symmetric S(ω)² drops out
     r = jnp.stack([array(x), array(y), array(z)], axis=1)
-    return r, array(omega), array(omega_dot), lane_norm(thrust_dir)
+    return r, array(omega), array(omega_dot), safe_norm(thrust_dir)
