@@ -1,6 +1,6 @@
 """dcjax's whole closed loop as a compiled numba program: the baseline a user would pick instead.
 
-Every controller of seed Table 5.2 (the same switched law as `dcjax.controllers`), both presets,
+Every controller of seed Table 5.2 (the same switched law as `dcjax.model.controllers`), both presets,
 both delay semantics ("exact" and "interpolate"), the same ring buffers and the same RK4 with
 the motors' lag solved exactly inside the step. One rollout is plain scalar code (3-vectors are
 tuples, which LLVM keeps in registers); `numba.prange` runs rollouts in parallel over the cores.
@@ -8,7 +8,7 @@ float32 and float64 are separate compilations whose every constant has the progr
 the float32 program really computes in float32 (a test reads numba's type map).
 
 Only the initial state (the reference-filled delay lines, not timed) comes from
-`dcjax.closed_loop.setup`; the time loop is written independently of dcjax, in the order of
+`dcjax.sim.closed_loop.setup`; the time loop is written independently of dcjax, in the order of
 docs/model.md §2 (position → attitude → mixer → physics). A test checks the RMSE against dcjax
 to 1e-5 in float64.
 
@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-from dcjax.vehicle import GRAVITY
+from dcjax.model.vehicle import GRAVITY
 
 # Per-rollout vehicle row (all in the program's dtype): mass, J, drag, η_max, the closed-form
 # allocation (d = arm/√2, κ), B⁻¹ row-major, the motor decays per RK4 stage (before, after the
@@ -114,7 +114,7 @@ def _build(dtype):
 
     @jit
     def unit_derivatives(w, dw, ddw):
-        """w/|w| and its first two time derivatives (dcjax.flatness.unit_vector_derivatives)."""
+        """w/|w| and its first two time derivatives (dcjax.model.flatness.unit_vector_derivatives)."""
         n = safe_norm(w)
         u = scale(ONE / n, w)
         dn = dot(u, dw)
@@ -146,7 +146,7 @@ def _build(dtype):
 
     @jit
     def flat_rates(acc, jerk, snap, yaw, yaw_rate, yaw_acc):
-        """ω_d and ω̇_d (body) of the reference, by differential flatness (dcjax.flatness)."""
+        """ω_d and ω̇_d (body) of the reference, by differential flatness (dcjax.model.flatness)."""
         z, dz, ddz = unit_derivatives((acc[0], acc[1], acc[2] + G), jerk, snap)
         c, s = np.cos(yaw), np.sin(yaw)
         x_c, x_perp = (c, s, ZERO), (-s, c, ZERO)
@@ -168,7 +168,7 @@ def _build(dtype):
 
     @jit
     def attitude(f_d, yaw, omega_d, omega_dot_d, quat):
-        """(5.15) and the error quaternion of R̃ = R_dᵀR, with R̃ᵀω_d, R̃ᵀω̇_d (dcjax.attitude)."""
+        """(5.15) and the error quaternion of R̃ = R_dᵀR, with R̃ᵀω_d, R̃ᵀω̇_d (dcjax.model.attitude)."""
         z_d = normalize(f_d)
         y_d = normalize(cross(z_d, (np.cos(yaw), np.sin(yaw), ZERO)))
         rd = (cross(y_d, z_d), y_d, z_d)
@@ -201,7 +201,7 @@ def _build(dtype):
 
     @jit
     def rotor_wrench(vrow, eta):
-        """w = B η in closed form (dcjax.vehicle.wrench_from_thrusts)."""
+        """w = B η in closed form (dcjax.model.vehicle.wrench_from_thrusts)."""
         d, k = vrow[V_D], vrow[V_KAPPA]
         e0, e1, e2, e3 = eta
         return (e0 + e1 + e2 + e3, d * (e0 + e1 - e2 - e3), d * (-e0 + e1 + e2 - e3),
@@ -332,7 +332,7 @@ def _build(dtype):
                         # the delayed one (at σ inside the step in the exact semantics)
                         newer, older = slots(step, ne, steps_per_mixer, cap_e)
                         u_d = read4(u_line, newer, older, fe)
-                        # RK4 (dcjax.dynamics.rk4_step), the stages at their own rotor thrusts
+                        # RK4 (dcjax.model.dynamics.rk4_step), the stages at their own rotor thrusts
                         w0 = rotor_wrench(vrow, motors(vrow, 0, eta, u_prev, u_d))
                         wm = rotor_wrench(vrow, motors(vrow, 1, eta, u_prev, u_d))
                         w1 = rotor_wrench(vrow, motors(vrow, 2, eta, u_prev, u_d))
@@ -408,9 +408,9 @@ def pack(vehicles, ctrls, trajs, config):
     in the config's dtype). Returns a dict of NumPy arrays and ints (not timed)."""
     import jax
 
-    from dcjax.baseline_numpy import batched_setup
-    from dcjax.clock import loop_structure
-    from dcjax.controllers import lead_times, lowpass_gain
+    from dcjax.model.controllers import lead_times, lowpass_gain
+    from dcjax.sim.baseline_numpy import batched_setup
+    from dcjax.sim.clock import loop_structure
 
     loops = loop_structure(jax.tree.map(lambda x: x[0], vehicles), config)
     (v, c, t), carry, consts = batched_setup(config)(vehicles, ctrls, trajs)

@@ -29,16 +29,16 @@ def _stages(vehicle, ctrl, traj, carry, consts, loops, dt):
     rollout's leaves; `state` is the force line, which only the push changes."""
     import jax.numpy as jnp
 
-    from dcjax.attitude import attitude_control
-    from dcjax.delay import delay_line_push, delay_line_read
-    from dcjax.dynamics import rk4_step
-    from dcjax.flatness import flat_outputs
-    from dcjax.mixer import mix
-    from dcjax.motors import switched_motor_response
-    from dcjax.position import position_control
-    from dcjax.rate import rate_control
-    from dcjax.trajectory import evaluate, position
-    from dcjax.vehicle import wrench_from_thrusts
+    from dcjax.model.attitude import attitude_control
+    from dcjax.model.delay import delay_line_push, delay_line_read
+    from dcjax.model.dynamics import rk4_step
+    from dcjax.model.flatness import flat_outputs
+    from dcjax.model.mixer import mix
+    from dcjax.model.motors import switched_motor_response
+    from dcjax.model.position import position_control
+    from dcjax.model.rate import rate_control
+    from dcjax.model.trajectory import evaluate, position
+    from dcjax.model.vehicle import wrench_from_thrusts
 
     dt_mix, dt_pos = loops.dt_mixer, loops.dt_position
     per_attitude = 1.0 / (loops.steps_per_mixer * loops.mixers_per_attitude)
@@ -124,11 +124,11 @@ def main(argv=None):
     import jax
     import jax.numpy as jnp
 
-    from dcjax import runner
-    from dcjax.bench import _inputs
-    from dcjax.clock import SimConfig, loop_structure
-    from dcjax.closed_loop import setup
-    from dcjax.vehicle import crazyflie
+    from dcjax.commands.bench import _inputs
+    from dcjax.model.vehicle import crazyflie
+    from dcjax.sim import runner
+    from dcjax.sim.clock import SimConfig, loop_structure
+    from dcjax.sim.closed_loop import setup
 
     config = SimConfig(duration=1.0)
     loops = loop_structure(crazyflie(), config)

@@ -8,7 +8,7 @@ point, like the CLI, may set global JAX config).
 
 import sys
 
-from dcjax.cli import main
+from dcjax.commands.cli import main
 
 if __name__ == "__main__":
     sys.exit(main(["bench", *sys.argv[1:]]))

@@ -1,6 +1,6 @@
 """Is the gradient tune optimal? Compare it with the best point of a dense lead-time grid.
 
-    python benchmarks/tune_vs_grid.py [--config tune/tune_crazyflie.toml] [--points 9]
+    python benchmarks/tune_vs_grid.py [--config configs/tune_crazyflie.toml] [--points 9]
 
 Runs `dcjax tune` on the config, then the sweep engine on a points³ grid over the same three
 lead times (τ_f,xy, τ_f,z, τ_η, geometric spacing) with the same plant, controller, horizon
@@ -23,18 +23,18 @@ import time
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
-    parser.add_argument("--config", default="tune/tune_crazyflie.toml")
+    parser.add_argument("--config", default="configs/tune_crazyflie.toml")
     parser.add_argument("--points", type=int, default=9, help="grid points per lead time")
     parser.add_argument("--out", default="results/tune_vs_grid.json")
     args = parser.parse_args(argv)
 
-    from dcjax.cli import _configure_jax
+    from dcjax.commands.cli import _configure_jax
 
     _configure_jax(None, cache=True)
     import numpy as np
 
-    from dcjax.sweep import parse_sweep, run_sweep
-    from dcjax.tune import load_tune, tune
+    from dcjax.commands.sweep import parse_sweep, run_sweep
+    from dcjax.commands.tune import load_tune, tune
 
     spec = load_tune(args.config)
     t0 = time.perf_counter()

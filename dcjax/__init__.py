@@ -12,16 +12,26 @@ Quick start::
     print(metrics.rmse)   # m
 """
 
-from dcjax.controllers import (CONTROLLER_LABELS, CONTROLLER_NAMES, Controller, GainSet,
-                               casc_pid, comb_dc, controller, diff_flat, lead_times, mixer_dc,
-                               pos_dc)
+from dcjax.commands.vehicle_file import load_vehicle, vehicle_toml
 from dcjax.errors import DcjaxError
-from dcjax.clock import SimConfig, check_delays
-from dcjax.closed_loop import Metrics, Trace, rollout, rollout_trace, stack
-from dcjax.api import batch_summary, rollout_batch, simulate, simulate_trace
-from dcjax.vehicle_file import load_vehicle, vehicle_toml
-from dcjax.trajectory import Trajectory, circle, figure_eight, hover, make_trajectory
-from dcjax.vehicle import Vehicle, crazyflie, intel_aero, make_vehicle
+from dcjax.model.controllers import (
+                               CONTROLLER_LABELS,
+                               CONTROLLER_NAMES,
+                               Controller,
+                               GainSet,
+                               casc_pid,
+                               comb_dc,
+                               controller,
+                               diff_flat,
+                               lead_times,
+                               mixer_dc,
+                               pos_dc,
+)
+from dcjax.model.trajectory import Trajectory, circle, figure_eight, hover, make_trajectory
+from dcjax.model.vehicle import Vehicle, crazyflie, intel_aero, make_vehicle
+from dcjax.sim.api import batch_summary, rollout_batch, simulate, simulate_trace
+from dcjax.sim.clock import SimConfig, check_delays
+from dcjax.sim.closed_loop import Metrics, Trace, rollout, rollout_trace, stack
 
 __version__ = "0.1.0"
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 import dcjax
-from dcjax.baseline_numpy import run_numpy_batch, run_python_loop
 from dcjax import SimConfig, rollout_batch, stack
+from dcjax.sim.baseline_numpy import run_numpy_batch, run_python_loop
 
 # Both are float64 implementations of the same equations in the same order; they differ only
 # in summation order, so RMSE agrees to far better than the required 1e-5 relative.
@@ -128,7 +128,7 @@ def test_bench_reports_each_gradient_against_the_forward_rate_of_its_own_run():
     """`bench.json`'s gradient_over_forward pairs each forward-mode gradient with the forward
     program of the same controller, dtype and batch (the 1/8 target is read from it), and
     leaves out gradients that have no such forward run and reverse-mode ones."""
-    from dcjax.bench import gradient_over_forward
+    from dcjax.commands.bench import gradient_over_forward
 
     def rec(mode, batch, rate, dtype="float32", ctrl="comb_dc"):
         return {"mode": mode, "batch": batch, "rollout_steps_per_s": rate, "dtype": dtype,

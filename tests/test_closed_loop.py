@@ -8,10 +8,21 @@ import numpy as np
 import pytest
 
 import dcjax
-from dcjax import (CONTROLLER_NAMES, SimConfig, circle, controller, crazyflie, figure_eight,
-                   hover, intel_aero, rollout, rollout_batch, stack)
-from dcjax import runner
-from dcjax.clock import capacities_for
+from dcjax import (
+    CONTROLLER_NAMES,
+    SimConfig,
+    circle,
+    controller,
+    crazyflie,
+    figure_eight,
+    hover,
+    intel_aero,
+    rollout,
+    rollout_batch,
+    stack,
+)
+from dcjax.sim import runner
+from dcjax.sim.clock import capacities_for
 
 VEHICLES = {"intel_aero": intel_aero, "crazyflie": crazyflie}
 PATHS = {"circle": circle, "figure8": figure_eight}

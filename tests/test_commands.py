@@ -17,12 +17,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import dcjax
-from dcjax import DcjaxError, SimConfig, runner
-from dcjax.controllers import controller, known_compensation
-from dcjax.sweep import parse_sweep, run_sweep
-from dcjax.tune import compile_loss, make_loss, parse_tune
-from dcjax.vehicle_file import load_vehicle, vehicle_toml
-from dcjax.vocabulary import parse_range, parse_trajectory_set, provenance
+from dcjax import DcjaxError, SimConfig
+from dcjax.commands.config import parse_range, parse_trajectory_set, provenance
+from dcjax.commands.sweep import parse_sweep, run_sweep
+from dcjax.commands.tune import compile_loss, make_loss, parse_tune
+from dcjax.commands.vehicle_file import load_vehicle, vehicle_toml
+from dcjax.model.controllers import controller, known_compensation
+from dcjax.sim import runner
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # A batch padded for the devices runs the same float32 program per row as a single rollout,
@@ -92,7 +93,7 @@ def test_a_bad_vehicle_file_names_the_file_the_key_and_the_value(tmp_path, what,
 
 
 def test_vehicle_cli_shows_checks_and_refuses_with_one_error_line(tmp_path):
-    cli = [sys.executable, "-m", "dcjax.cli"]
+    cli = [sys.executable, "-m", "dcjax.commands.cli"]
     shown = subprocess.run(cli + ["vehicle", "show", "intel_aero"], capture_output=True,
                            text=True, cwd=REPO, timeout=120)
     assert shown.returncode == 0
@@ -218,7 +219,7 @@ def _random_batch(n, seed):
 def test_any_batch_size_on_any_device_count_equals_single_rollouts():
     """Batches of 1-9 rollouts on 1 and 2 devices, whole or in chunks, padded by the runner to
     one shape per device count (so this compiles two batch programs)."""
-    cfg = dcjax.clock.capacities_for(dcjax.intel_aero(), SimConfig(duration=SHORT), 0.03, 0.005)
+    cfg = dcjax.sim.clock.capacities_for(dcjax.intel_aero(), SimConfig(duration=SHORT), 0.03, 0.005)
     items = _random_batch(9, seed=1)
     single = jax.jit(dcjax.rollout, static_argnames="config")
     expected = np.array([float(single(*it, config=cfg).rmse) for it in items])
@@ -300,7 +301,7 @@ def test_fuzz_small_sweeps_raise_only_dcjax_errors_and_equal_single_rollouts(tmp
     if not 1 <= spec.n_rollouts <= 9:
         return
     out = tmp_path / f"s{abs(hash(json.dumps(raw, sort_keys=True)))}_{n_devices}"
-    import dcjax.sweep as sweep_mod
+    import dcjax.commands.sweep as sweep_mod
 
     devices = jax.local_devices()[:n_devices]
     with warnings.catch_warnings():

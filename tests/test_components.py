@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 from dcjax import circle, crazyflie, figure_eight, intel_aero, make_trajectory
-from dcjax.delay import delay_line_prefill, delay_line_push, delay_line_read, split_delay
-from dcjax.flatness import flat_outputs
-from dcjax.motors import motor_response
-from dcjax.rotation import attitude_error, hat, quat_to_rotation, rotation_to_quat, vee
-from dcjax.closed_loop import reference_rotor_thrusts
-from dcjax.trajectory import evaluate, position
-from dcjax.vehicle import GRAVITY, allocation_inverse, allocation_matrix, wrench_from_thrusts
+from dcjax.model.delay import delay_line_prefill, delay_line_push, delay_line_read, split_delay
+from dcjax.model.flatness import flat_outputs
+from dcjax.model.motors import motor_response
+from dcjax.model.rotation import attitude_error, hat, quat_to_rotation, rotation_to_quat, vee
+from dcjax.model.trajectory import evaluate, position
+from dcjax.model.vehicle import GRAVITY, allocation_inverse, allocation_matrix, wrench_from_thrusts
+from dcjax.sim.closed_loop import reference_rotor_thrusts
 
 F64 = jnp.float64
 # Central differences with h = 1e-5 s on smooth signals: truncation ~h² ≈ 1e-10, round-off

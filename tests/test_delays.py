@@ -10,10 +10,16 @@ import numpy as np
 import pytest
 
 import dcjax
-from dcjax import SimConfig, runner
-from dcjax.delay import (arrival_ticks, delay_line_prefill, delay_line_push, delay_line_read,
-                         split_delay)
-from dcjax.motors import switch_decays, switched_motor_response
+from dcjax import SimConfig
+from dcjax.model.delay import (
+    arrival_ticks,
+    delay_line_prefill,
+    delay_line_push,
+    delay_line_read,
+    split_delay,
+)
+from dcjax.model.motors import switch_decays, switched_motor_response
+from dcjax.sim import runner
 
 F64 = jnp.float64
 # float64 identities (exact arrival vs interpolation at whole ticks): the two programs do the

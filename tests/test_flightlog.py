@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from dcjax import DcjaxError
-from dcjax.flightlog import load_log, longest_run
-from dcjax.vehicle import GRAVITY
+from dcjax.model.vehicle import GRAVITY
+from dcjax.sysid.flightlog import load_log, longest_run
 
 DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data")
 CIRCLE = os.path.join(DATA, "nanobench_B2_circle_fast_rep1_excerpt.csv")

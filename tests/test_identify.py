@@ -13,18 +13,27 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dcjax import sysid
-from dcjax.clock import SimConfig, capacities_for_all
-from dcjax.closed_loop import rollout_trace
-from dcjax.controllers import controller, known_compensation
-from dcjax.dynamics import flapping_torque
+from dcjax.commands.identify import (
+    channel_variance,
+    grid_program,
+    hover_scale,
+    identify,
+    identify_each,
+    load_identify,
+    make_programs,
+    parse_identify,
+    read_logs,
+    theta_at,
+)
 from dcjax.errors import DcjaxError
-from dcjax.identify import (channel_variance, grid_program, hover_scale, identify,
-                            identify_each, load_identify, make_programs, parse_identify,
-                            read_logs, theta_at)
-from dcjax.synthetic import band_limited_noise, firmware_lowpass, synthetic_log
-from dcjax.trajectory import figure_eight
-from dcjax.vehicle import crazyflie
+from dcjax.model.controllers import controller, known_compensation
+from dcjax.model.dynamics import flapping_torque
+from dcjax.model.trajectory import figure_eight
+from dcjax.model.vehicle import crazyflie
+from dcjax.sim.clock import SimConfig, capacities_for_all
+from dcjax.sim.closed_loop import rollout_trace
+from dcjax.sysid import shooting
+from dcjax.sysid.synthetic import band_limited_noise, firmware_lowpass, synthetic_log
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
 EXCERPTS = [os.path.join(DATA, "nanobench_B2_circle_fast_rep1_excerpt.csv"),
@@ -47,7 +56,7 @@ def test_actuator_model_reproduces_the_closed_loops_rotor_thrusts(excited_trace)
     """The shift + associative scan gives the ring buffer + sub-step switch's η exactly once the
     delay line's different pre-t=0 history has decayed (e^{-50·0.6} ≈ 1e-13)."""
     v, tr = excited_trace
-    _, _, eta_end = jax.jit(sysid.actuator_thrusts, static_argnums=3)(
+    _, _, eta_end = jax.jit(shooting.actuator_thrusts, static_argnums=3)(
         jnp.asarray(tr.command), v.mixer_delay, v.motor_gain, 1e-3)
     err = np.abs(np.asarray(eta_end) - tr.eta)
     assert np.max(err[600:]) < 1e-10
@@ -56,10 +65,10 @@ def test_actuator_model_reproduces_the_closed_loops_rotor_thrusts(excited_trace)
 
 def test_window_rates_reproduce_the_closed_loops_body_rates(excited_trace):
     v, tr = excited_trace
-    start, mid, end = (np.asarray(x) for x in jax.jit(sysid.actuator_thrusts, static_argnums=3)(
+    start, mid, end = (np.asarray(x) for x in jax.jit(shooting.actuator_thrusts, static_argnums=3)(
         jnp.asarray(tr.command), v.mixer_delay, v.motor_gain, 1e-3))
     k0, steps = 900, 200
-    rates = jax.jit(sysid.window_rates, static_argnums=6)(v, jnp.asarray(tr.omega_b[k0 - 1]), jnp.asarray(tr.quat[k0 - 1]),
+    rates = jax.jit(shooting.window_rates, static_argnums=6)(v, jnp.asarray(tr.omega_b[k0 - 1]), jnp.asarray(tr.quat[k0 - 1]),
                                start[k0:k0 + steps], mid[k0:k0 + steps], end[k0:k0 + steps], 1e-3)
     assert np.max(np.abs(np.asarray(rates)[1:] - tr.omega_b[k0:k0 + steps])) < 1e-9
     assert np.max(np.abs(tr.omega_b[k0:k0 + steps])) > 0.1   # the window does rotate
@@ -72,7 +81,7 @@ def test_a_held_torque_spins_the_window_up_at_torque_over_inertia():
     eta = jnp.full((40, 4), 0.08)
     torque = flapping_torque(3e-4, jnp.array([0.0, 0.5, 0.0]))   # moving left: roll +
     assert np.allclose(np.asarray(torque), [1.5e-4, 0.0, 0.0])
-    rates = jax.jit(sysid.window_rates, static_argnums=6)(
+    rates = jax.jit(shooting.window_rates, static_argnums=6)(
         v, jnp.zeros(3), jnp.array([1.0, 0.0, 0.0, 0.0]), eta, eta, eta, 1e-3, torque)
     t = 1e-3 * np.arange(41)
     np.testing.assert_allclose(np.asarray(rates)[:, 0], 1.5e-4 * t / float(v.inertia[0]),
@@ -83,11 +92,11 @@ def test_a_held_torque_spins_the_window_up_at_torque_over_inertia():
 
 
 def test_command_map_inverse_round_trips():
-    coeffs = sysid.COMMAND_MAPS["forster2015"]["coefficients"]
+    coeffs = shooting.COMMAND_MAPS["forster2015"]["coefficients"]
     pwm = np.array([[20000.0, 35000.0, 50000.0, 65000.0]])
     vbat = np.array([3.6])
-    thrust = np.asarray(sysid.rotor_thrust(pwm, vbat, coeffs, 3.7, 0.7))
-    assert np.allclose(sysid.command_for_thrust(thrust, vbat, coeffs, 3.7, 0.7), pwm, rtol=1e-9)
+    thrust = np.asarray(shooting.rotor_thrust(pwm, vbat, coeffs, 3.7, 0.7))
+    assert np.allclose(shooting.command_for_thrust(thrust, vbat, coeffs, 3.7, 0.7), pwm, rtol=1e-9)
 
 
 def _spec(names, free=None, **model):
@@ -116,15 +125,15 @@ def synthetic_logs():
 def test_gradients_match_finite_differences_in_both_modes(synthetic_logs):
     spec = _spec(["a"], free=["mixer_delay", "motor_gain", "thrust_scale", "flapping_moment",
                               "arm", "kappa"])
-    win = sysid.cut_windows(synthetic_logs[4], spec.windows, spec.motor_order)
-    data = jax.tree.map(jnp.asarray, sysid.stack_windows([win]))
+    win = shooting.cut_windows(synthetic_logs[4], spec.windows, spec.motor_order)
+    data = jax.tree.map(jnp.asarray, shooting.stack_windows([win]))
     norm = np.ones(4)
     theta = jnp.asarray(theta_at(spec, 0.0073, 0.045)
                         + np.array([0.0, 0.0, 0.02, 0.5, -0.1, 0.1]))
     grads = {}
     for mode in ("reverse", "forward"):
         spec_m = dataclasses.replace(spec, mode=mode)
-        loss, _, _, value_and_grad = make_programs(spec_m, sysid.window_steps(win))
+        loss, _, _, value_and_grad = make_programs(spec_m, shooting.window_steps(win))
         grads[mode] = np.asarray(jax.jit(value_and_grad)(theta, data, norm, 0.7)[1])
     h = 1e-5
     fd = np.array([(float(loss(theta.at[i].add(h), data, norm, 0.7))
@@ -139,11 +148,11 @@ def test_identification_loss_has_no_kink_at_a_whole_tick(synthetic_logs):
     """The identification model reads Δ_η with exact arrival (a switch σ into the tick), so its
     loss is smooth across whole ticks: the one-sided derivatives at Δ_η = 10 ms agree to 1e-3
     relative (measured 7e-6; the closed loop's interpolated read jumps ~6 % there, issue 10).
-    scripts/identify_kinks.py also fits from 16 starts: all end at 10.03-10.06 ms."""
+    benchmarks/identify_kinks.py also fits from 16 starts: all end at 10.03-10.06 ms."""
     spec = _spec(["a"])
-    win = sysid.cut_windows(synthetic_logs[4], spec.windows, spec.motor_order)
+    win = shooting.cut_windows(synthetic_logs[4], spec.windows, spec.motor_order)
     data = jax.tree.map(lambda x: jnp.asarray(x)[None], win)
-    loss = make_programs(spec, sysid.window_steps(win))[0]
+    loss = make_programs(spec, shooting.window_steps(win))[0]
     theta = jnp.asarray(theta_at(spec, 0.010, 0.045))
     h = jnp.asarray([1e-7, 0.0, 0.0])
     f0 = float(loss(theta, data, np.ones(4), 0.7))
@@ -176,21 +185,21 @@ def test_sensor_filter_taps_equal_the_firmware_recursion():
     analog Butterworth's low-frequency delay √2/(2π fc) (2.8 ms at 80 Hz, 7.5 ms at 30 Hz)."""
     x = band_limited_noise(np.random.default_rng(1), 3000, 2, 1e-3, 40.0) + 1.5
     for cutoff in (80.0, 30.0):
-        taps = sysid.lowpass_taps(cutoff, 1e-3)
-        fir = np.asarray(sysid.causal_filter(jnp.asarray(x), taps,
+        taps = shooting.lowpass_taps(cutoff, 1e-3)
+        fir = np.asarray(shooting.causal_filter(jnp.asarray(x), taps,
                                              jnp.tile(x[:1], (taps.size - 1, 1))))
         iir = firmware_lowpass(x, cutoff, 1e-3)
         assert np.max(np.abs(fir - iir)) < 1e-6 * np.max(np.abs(x))
         assert np.max(np.abs(iir - x)) > 0.1          # the filter does change the signal
         expected = np.sqrt(2.0) / (2.0 * np.pi * cutoff)
-        assert abs(sysid.group_delay(taps, 1e-3) / expected - 1.0) < 0.03
+        assert abs(shooting.group_delay(taps, 1e-3) / expected - 1.0) < 0.03
 
 
 def test_modelled_sensor_filters_keep_their_delay_out_of_the_dead_time(synthetic_logs):
     """A log whose gyro and acc went through the Crazyflie firmware's filters (80 / 30 Hz): the
     loss over Δ_η (at the true lag and scale) has its minimum at the true 10 ms when the model
     filters its predictions the same way, and ≥ 2.5 ms later when it does not (the filters'
-    delays read as dead time; fitted alone, scripts/identify_filters.py: +3.2 to +4.5 ms
+    delays read as dead time; fitted alone, benchmarks/identify_filters.py: +3.2 to +4.5 ms
     unmodelled, −0.01 to +0.51 ms modelled on the five plants)."""
     v = crazyflie(jnp.float64, mixer_delay=0.010, motor_gain=20.0)
     log = synthetic_log(v, thrust_scale=0.7, seed=4, duration=12.0, gyro_lowpass_hz=80.0,
@@ -200,9 +209,9 @@ def test_modelled_sensor_filters_keep_their_delay_out_of_the_dead_time(synthetic
     for label, model in (("modelled", {"gyro_lowpass_hz": 80.0, "acc_lowpass_hz": 30.0}),
                          ("unmodelled", {})):
         spec = _spec(["a"], **model)
-        win = sysid.cut_windows(log, spec.windows, spec.motor_order)
+        win = shooting.cut_windows(log, spec.windows, spec.motor_order)
         data = jax.tree.map(lambda x: jnp.asarray(x)[None], win)
-        loss = make_programs(spec, sysid.window_steps(win))[0]
+        loss = make_programs(spec, shooting.window_steps(win))[0]
         thetas = np.stack([theta_at(spec, d, 0.05) for d in delays])
         scale0 = hover_scale(spec, jax.tree.map(lambda x: np.asarray(x)[None], win))
         surface = np.asarray(grid_program(loss)(jnp.asarray(thetas), data, np.ones(4), scale0))
@@ -243,7 +252,7 @@ def test_a_plant_no_vehicle_can_have_keeps_the_fit_and_writes_no_plant_toml(tmp_
     """When the estimates make no valid vehicle (a freed inertia fitted on NanoBench broke the
     triangle inequality), identify.json and the plots are still written, plant.toml is not,
     and the error says both."""
-    import dcjax.identify as identify_module
+    import dcjax.commands.identify as identify_module
 
     def refuse(*_args):
         raise DcjaxError("inertia [4.1e-05, 3.7e-05, 1.3e-04] violates the triangle inequality")
@@ -283,7 +292,7 @@ grid = {{ mixer_delay = {{ start = 0.0, stop = 0.02, num = 3 }}, motor_time_cons
     out = tmp_path / "out"
     env = dict(os.environ)
     run = lambda *args: subprocess.run(  # noqa: E731
-        [sys.executable, "-m", "dcjax.cli", "--devices", "1", "identify", str(cfg), "--out",
+        [sys.executable, "-m", "dcjax.commands.cli", "--devices", "1", "identify", str(cfg), "--out",
          str(out), "--no-progress", *args], capture_output=True, text=True, env=env, timeout=300)
     done = run()
     assert done.returncode == 0, done.stderr
@@ -291,15 +300,15 @@ grid = {{ mixer_delay = {{ start = 0.0, stop = 0.02, num = 3 }}, motor_time_cons
     assert set(result["estimates"]) == {"mixer_delay", "motor_gain", "motor_time_constant",
                                         "thrust_scale", "flapping_moment"}
     assert [p["set"] for p in result["per_log"]] == ["train", "test"]
-    assert set(result["test_nrmse"]) == set(sysid.CHANNELS)
+    assert set(result["test_nrmse"]) == set(shooting.CHANNELS)
     # the RMSE in SI units is the NRMSE times the set's own standard deviation
     spec = load_identify(str(cfg))
-    std = np.sqrt(channel_variance(sysid.stack_windows(read_logs(spec, spec.train))))
-    for c, sd in zip(sysid.CHANNELS, std):
+    std = np.sqrt(channel_variance(shooting.stack_windows(read_logs(spec, spec.train))))
+    for c, sd in zip(shooting.CHANNELS, std):
         assert result["train_rmse"][c] == pytest.approx(result["train_nrmse"][c] * sd, rel=1e-9)
     for name in ("plant.toml", "loss_surface.png", "per_log.png", "fit_test.png"):
         assert (out / name).stat().st_size > 0
-    from dcjax.vehicle_file import load_vehicle
+    from dcjax.commands.vehicle_file import load_vehicle
     plant = load_vehicle(str(out / "plant.toml"), dtype=jnp.float64)
     assert float(plant.mixer_delay) == pytest.approx(result["estimates"]["mixer_delay"])
     assert float(plant.flapping_moment) == pytest.approx(result["estimates"]["flapping_moment"])
@@ -307,6 +316,6 @@ grid = {{ mixer_delay = {{ start = 0.0, stop = 0.02, num = 3 }}, motor_time_cons
     done = run("--evaluate", str(out / "plant.toml"))
     assert done.returncode == 0, done.stderr
     scored = json.loads((out / "evaluate.json").read_text())
-    for c in sysid.CHANNELS:
+    for c in shooting.CHANNELS:
         assert scored["train_nrmse"][c] == pytest.approx(result["train_nrmse"][c], rel=1e-6)
         assert scored["test_rmse"][c] == pytest.approx(result["test_rmse"][c], rel=1e-6)

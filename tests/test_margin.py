@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 import dcjax
-from dcjax import DcjaxError, runner
-from dcjax.margin import _flown, _within, Row, parse_margin, run_margin, vehicle_config
-from dcjax.sweep import parse_sweep, run_sweep
+from dcjax import DcjaxError
+from dcjax.commands.margin import Row, _flown, _within, parse_margin, run_margin, vehicle_config
+from dcjax.commands.sweep import parse_sweep, run_sweep
+from dcjax.sim import runner
 
 DURATION = 2.0     # s: long enough for the delays to matter, short enough for the suite
 # A batched float32 program against a single rollout: XLA fuses them differently (~1e-5).

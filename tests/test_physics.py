@@ -9,10 +9,10 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from dcjax import crazyflie, intel_aero
-from dcjax.dynamics import INTEGRATORS, RigidBodyState, rigid_body_deriv
-from dcjax.motors import motor_response
-from dcjax.rotation import quat_to_rotation
-from dcjax.vehicle import GRAVITY, allocation_matrix
+from dcjax.model.dynamics import INTEGRATORS, RigidBodyState, rigid_body_deriv
+from dcjax.model.motors import motor_response
+from dcjax.model.rotation import quat_to_rotation
+from dcjax.model.vehicle import GRAVITY, allocation_matrix
 
 F64 = jnp.float64
 # RK4 at 1 ms on a 1 s manoeuvre: measured ~1e-10 m; 1e-8 leaves room for summation order.
@@ -197,8 +197,8 @@ def test_a_plant_with_a_flapping_moment_flies_it_only_with_the_switch_on():
     off by cm instead of mm under the chapter's Comb. DC gains), and c = 0 in the same program
     flies the chapter's plant."""
     import dcjax
-    from dcjax.clock import SimConfig, capacities_for_all, check_delays
     from dcjax.errors import DcjaxError
+    from dcjax.sim.clock import SimConfig, capacities_for_all, check_delays
 
     base = crazyflie(dtype=F64)
     flapping = dataclasses.replace(base, flapping_moment=jnp.asarray(3.8e-4, F64))

@@ -4,9 +4,9 @@ import json
 
 import pytest
 
-from dcjax.cli import main
-from dcjax.controllers import CONTROLLER_NAMES
-from dcjax.reproduce import evaluate_claims
+from dcjax.commands.cli import main
+from dcjax.commands.reproduce import evaluate_claims
+from dcjax.model.controllers import CONTROLLER_NAMES
 
 
 @pytest.fixture(scope="module")

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 
 import dcjax
-from dcjax.controllers import controller, known_compensation
+from dcjax.commands.sweep import load_sweep, parse_sweep, plan_chunks, run_sweep
 from dcjax.errors import DcjaxError
-from dcjax.clock import SimConfig
-from dcjax.closed_loop import rollout
-from dcjax.sweep import load_sweep, parse_sweep, plan_chunks, run_sweep
+from dcjax.model.controllers import controller, known_compensation
+from dcjax.sim.clock import SimConfig
+from dcjax.sim.closed_loop import rollout
 
 # The sweep builds its float32 inputs vectorised (e.g. Δ_f·scale in one array op), the single
 # rollouts through the constructors: inputs differ by float32 round-off, which the closed loop
@@ -71,9 +71,9 @@ def test_sweep_equals_rollouts_run_one_by_one(tmp_path):
     single = jax.jit(rollout, static_argnames="config")
     cfg = SimConfig(duration=1.0)
     for r in rows[::5]:
-        veh = dcjax.vehicle.PRESETS[r["vehicle"]]()
+        veh = dcjax.model.vehicle.PRESETS[r["vehicle"]]()
         s = float(r["delay_scale"])
-        plant = dcjax.vehicle.scale_delays(veh, s)
+        plant = dcjax.model.vehicle.scale_delays(veh, s)
         ctrl = known_compensation(controller(r["controller"], veh), plant)
         size = float(r["size_scale"])
         traj = (dcjax.circle(radius=size) if r["trajectory"] == "circle"
@@ -116,7 +116,7 @@ def test_kill_minus_9_mid_sweep_then_resume_equals_uninterrupted(tmp_path):
     cfg = _write(tmp_path, SMALL.replace("duration = 1.0", "duration = 2.0")
                  .replace("chunk_size = 6", "chunk_size = 2"))
     env = dict(os.environ, XLA_FLAGS=ONE_DEVICE_XLA_FLAGS)
-    cmd = [sys.executable, "-m", "dcjax.cli", "--devices", "1", "--no-cache", "sweep", cfg,
+    cmd = [sys.executable, "-m", "dcjax.commands.cli", "--devices", "1", "--no-cache", "sweep", cfg,
            "--no-progress"]
     out_killed = str(tmp_path / "killed")
     proc = subprocess.Popen(cmd + ["--out", out_killed], env=env, cwd=REPO,
@@ -157,7 +157,7 @@ def test_two_processes_with_jax_distributed_equal_one_process(tmp_path):
     cfg = _write(tmp_path, SMALL.replace('vehicles = ["crazyflie", "intel_aero"]',
                                          'vehicles = ["crazyflie"]'))
     base_env = dict(os.environ, XLA_FLAGS=ONE_DEVICE_XLA_FLAGS)
-    cmd = [sys.executable, "-m", "dcjax.cli", "--devices", "1", "sweep", cfg,
+    cmd = [sys.executable, "-m", "dcjax.commands.cli", "--devices", "1", "sweep", cfg,
            "--no-progress"]
     single = subprocess.run(cmd + ["--out", str(tmp_path / "one")], env=base_env, cwd=REPO,
                             capture_output=True, timeout=600)

@@ -7,11 +7,21 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dcjax.controllers import controller
+from dcjax.commands.tune import (
+    apply_params,
+    compile_loss,
+    decode,
+    encode,
+    load_tune,
+    make_loss,
+    parse_tune,
+    tune,
+    tune_programs,
+    value_and_grad,
+)
 from dcjax.errors import DcjaxError
-from dcjax.tune import (apply_params, compile_loss, decode, encode, load_tune, make_loss,
-                        parse_tune, tune, tune_programs, value_and_grad)
-from dcjax.vehicle import PRESETS
+from dcjax.model.controllers import controller
+from dcjax.model.vehicle import PRESETS
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # float64 central differences with step 1e-4 in θ on a smooth loss: truncation ~1e-8 relative.
@@ -79,7 +89,7 @@ def test_only_lead_times_matter():
                          "lead_eta": float(1 / a.comp_lambda_eta + a.comp_delta_eta)})
     assert float(b.comp_delta_f) == 0.0 and float(a.comp_delta_f) > 0
     from dcjax import figure_eight, simulate
-    from dcjax.clock import SimConfig
+    from dcjax.sim.clock import SimConfig
 
     cfg = SimConfig(duration=2.0, dtype="float64")
     path = figure_eight(dtype=jnp.float64)
@@ -133,9 +143,9 @@ def test_interrupted_tune_resumes_to_the_same_result(lead_eta_tune, tmp_path):
 
 def test_ready_tune_configs_parse():
     for name in ("tune_crazyflie", "tune_aero", "tune_high_delay"):
-        spec = load_tune(os.path.join(REPO, "tune", f"{name}.toml"))
+        spec = load_tune(os.path.join(REPO, "configs", f"{name}.toml"))
         assert spec.free == ("lead_f_xy", "lead_f_z", "lead_eta")
         assert len(spec.train) == 8 and len(spec.test) == 4
-    high = load_tune(os.path.join(REPO, "tune", "tune_high_delay.toml"))
+    high = load_tune(os.path.join(REPO, "configs", "tune_high_delay.toml"))
     assert float(high.plants[0].position_delay) == pytest.approx(0.03)
     assert float(high.plants[0].motor_gain) == pytest.approx(20.0 / 3)

@@ -17,8 +17,8 @@ from hypothesis import strategies as st
 
 import dcjax
 from dcjax import DcjaxError, SimConfig
-from dcjax.sweep import parse_sweep
-from dcjax.tune import parse_tune
+from dcjax.commands.sweep import parse_sweep
+from dcjax.commands.tune import parse_tune
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CF = dict(mass=0.033, inertia=(1.57e-5, 1.66e-5, 2.93e-5), arm=0.046, kappa=0.006,
@@ -126,12 +126,12 @@ def test_batch_summary_excludes_and_counts_diverged():
 def test_cli_prints_the_message_without_traceback_and_exits_nonzero(tmp_path):
     cfg = tmp_path / "bad.toml"
     cfg.write_text('vehicles = ["crazyflie"]\ncontrolers = ["comb_dc"]\n')
-    out = subprocess.run([sys.executable, "-m", "dcjax.cli", "--no-cache", "sweep", str(cfg)],
+    out = subprocess.run([sys.executable, "-m", "dcjax.commands.cli", "--no-cache", "sweep", str(cfg)],
                          capture_output=True, text=True, cwd=REPO, timeout=120)
     assert out.returncode == 2
     assert "did you mean 'controllers'" in out.stderr
     assert "Traceback" not in out.stderr
-    missing = subprocess.run([sys.executable, "-m", "dcjax.cli", "--no-cache", "tune",
+    missing = subprocess.run([sys.executable, "-m", "dcjax.commands.cli", "--no-cache", "tune",
                               str(tmp_path / "nope.toml")], capture_output=True, text=True,
                              cwd=REPO, timeout=120)
     assert missing.returncode == 2 and "does not exist" in missing.stderr
@@ -153,9 +153,9 @@ valid_vehicles = st.fixed_dictionaries({
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(valid_vehicles)
 def test_random_valid_inputs_roll_out_finite_or_flagged(d):
-    base = dcjax.vehicle.PRESETS[d["preset"]]()
+    base = dcjax.model.vehicle.PRESETS[d["preset"]]()
     scale = d["mass"] / float(base.mass)
-    veh = dcjax.vehicle.PRESETS[d["preset"]](
+    veh = dcjax.model.vehicle.PRESETS[d["preset"]](
         mass=d["mass"], inertia=tuple(np.asarray(base.inertia) * scale), arm=d["arm"],
         motor_gain=d["motor_gain"], thrust_to_weight=d["thrust_to_weight"],
         position_delay=d["position_delay"], mixer_delay=d["mixer_delay"])

@@ -1,0 +1,272 @@
+"""The `dcjax` command line: reproduce, sweep, tune, margin, identify, vehicle, bench.
+
+This module (with the test configuration) is the only place that changes global JAX config: it
+creates one CPU device per core (so sharded sweeps use every core) and turns on JAX's persistent
+compilation cache, both before JAX is first used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+
+
+def _configure_jax(devices: int | None, cache: bool) -> None:
+    import jax
+
+    n = devices or os.cpu_count() or 1
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except Exception:  # noqa: BLE001 - older JAX: fall back to the XLA flag
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                                   + f" --xla_force_host_platform_device_count={n}")
+    coordinator = os.environ.get("DCJAX_COORDINATOR")
+    if coordinator:
+        # Multi-process sweeps: must come before anything touches the XLA backend.
+        jax.distributed.initialize(coordinator_address=coordinator,
+                                   num_processes=int(os.environ["DCJAX_NUM_PROCESSES"]),
+                                   process_id=int(os.environ["DCJAX_PROCESS_ID"]))
+    if cache:
+        cache_dir = os.environ.get("DCJAX_CACHE_DIR",
+                                   os.path.join(os.path.expanduser("~"), ".cache", "dcjax", "xla"))
+        jax.config.update("jax_compilation_cache_dir", cache_dir)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def _vehicle_args(entries) -> dict:
+    """--vehicle NAME|FILE (repeatable) → {label: Vehicle}, read like a config's vehicles."""
+    from dcjax.commands.config import parse_vehicles
+
+    return parse_vehicles("--vehicle", list(entries)) if entries else None
+
+
+def _number_list(flag: str, text: str) -> tuple[float, ...]:
+    from dcjax.errors import DcjaxError
+
+    try:
+        values = tuple(float(s) for s in text.split(","))
+    except ValueError:
+        raise DcjaxError(f"{flag} must be comma-separated numbers, got {text!r}") from None
+    if not values or any(not (v > 0) or v == float("inf") for v in values):
+        raise DcjaxError(f"{flag} values must be finite and > 0, got {text!r}")
+    return values
+
+
+def _cmd_reproduce(args) -> int:
+    from dcjax.commands.reproduce import reproduce
+    from dcjax.sim.clock import SimConfig
+
+    scales = _number_list("--delay-scales", args.delay_scales)
+    _, _, table = reproduce(args.out, SimConfig(duration=args.duration, delay_read=args.delay_read),
+                            scales, vehicles=_vehicle_args(args.vehicle))
+    print()
+    print(table)
+    return 0
+
+
+def _enable_x64_if_asked(dtype: str) -> None:
+    import jax
+
+    if dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+
+
+def _cmd_sweep(args) -> int:
+    from dcjax.commands.sweep import load_sweep, run_sweep_file
+
+    _enable_x64_if_asked(load_sweep(args.config).config.dtype)
+    run_sweep_file(args.config, out_dir=args.out, resume=args.resume,
+                   progress=not args.no_progress, chunk_size=args.chunk_size)
+    return 0
+
+
+def _cmd_tune(args) -> int:
+    from dcjax.commands.tune import load_tune, run_tune_file
+
+    _enable_x64_if_asked(load_tune(args.config).config.dtype)
+    run_tune_file(args.config, out_dir=args.out, progress=not args.no_progress,
+                  resume=args.resume)
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    import jax
+
+    from dcjax.commands.bench import run_bench
+
+    jax.config.update("jax_enable_x64", True)   # float64 rows; float32 stays explicit
+    jax.config.update("jax_enable_compilation_cache", False)   # compile times must be real
+
+    vehicles = _vehicle_args([args.vehicle]) if args.vehicle else None
+    label, vehicle = next(iter(vehicles.items())) if vehicles else ("crazyflie", None)
+    run_bench(quick=args.quick, out_file=args.out, vehicle=vehicle, vehicle_label=label)
+    return 0
+
+
+def _cmd_margin(args) -> int:
+    from dcjax.commands.margin import run_margin_file
+
+    overrides = {}
+    if args.vehicle:
+        overrides["vehicles"] = list(args.vehicle)
+    if args.controllers:
+        overrides["controllers"] = args.controllers.split(",")
+    if args.paths:
+        overrides["trajectories"] = args.paths.split(",")
+    if args.margins:
+        overrides["margins"] = args.margins.split(",")
+    for key in ("budget_cm", "compensators", "duration", "delay_read"):
+        if getattr(args, key) is not None:
+            overrides[key] = getattr(args, key)
+    run_margin_file(args.config, overrides, out_dir=args.out, progress=not args.no_progress)
+    return 0
+
+
+def _cmd_identify(args) -> int:
+    import jax
+
+    from dcjax.commands.identify import run_identify_file
+
+    jax.config.update("jax_enable_x64", True)   # identification runs in float64
+    run_identify_file(args.config, out_dir=args.out, evaluate_plant=args.evaluate,
+                      progress=not args.no_progress)
+    return 0
+
+
+def _cmd_vehicle(args) -> int:
+    from dcjax.commands.config import parse_vehicle
+    from dcjax.commands.vehicle_file import vehicle_toml
+
+    if args.action == "show":
+        _, vehicle = parse_vehicle("vehicle", args.vehicle)
+        sys.stdout.write(vehicle_toml(vehicle))
+        return 0
+    from dcjax.commands.vehicle_file import load_vehicle
+
+    vehicle = load_vehicle(args.vehicle)
+    print(f"{args.vehicle}: ok ({vehicle.name}: mass {float(vehicle.mass):g} kg, "
+          f"λ_η {float(vehicle.motor_gain):g} 1/s, Δ_η {float(vehicle.mixer_delay) * 1e3:g} ms, "
+          f"Δ_f {float(vehicle.position_delay) * 1e3:g} ms, loops {vehicle.position_hz:g}/"
+          f"{vehicle.attitude_hz:g}/{vehicle.mixer_hz:g} Hz)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dcjax",
+        description="JAX-vectorised multirotor simulator with actuation delays and first-order "
+                    "delay compensation (O'Connell 2023, ch. 5).")
+    parser.add_argument("--devices", type=int, default=None,
+                        help="CPU devices to create (default: one per core)")
+    parser.add_argument("--no-cache", action="store_true",
+                        help="disable JAX's persistent compilation cache")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("reproduce", help="run the chapter's experiment and check its claims")
+    p.add_argument("--out", default="results/reproduce", help="output folder")
+    p.add_argument("--duration", type=float, default=10.0, help="rollout length, s")
+    p.add_argument("--delay-scales", default="1,2,3,4,5,6",
+                   help="comma-separated delay scales for claim 5")
+    p.add_argument("--vehicle", action="append", metavar="NAME|FILE",
+                   help="fly this preset or vehicle file (repeatable; default: both presets, "
+                        "whose comparison the chapter's claims need)")
+    p.add_argument("--delay-read", default="exact", choices=("exact", "interpolate"),
+                   help="fractional-delay semantics (docs/model.md §3)")
+    p.set_defaults(func=_cmd_reproduce)
+
+    p = sub.add_parser("sweep", help="run a parameter sweep from a TOML config")
+    p.add_argument("config", help="sweep config (TOML); see README 'Sweep configs'")
+    p.add_argument("--out", default=None, help="output folder (default: results/<config name>)")
+    p.add_argument("--resume", action="store_true", help="finish an interrupted sweep")
+    p.add_argument("--chunk-size", type=int, default=None, help="rollouts per compiled call")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_sweep)
+
+    p = sub.add_parser("tune", help="tune the delay compensation by gradient descent")
+    p.add_argument("config", help="tune config (TOML); see README 'Tune configs'")
+    p.add_argument("--out", default=None, help="output folder (default: results/<config name>)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted tune")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_tune)
+
+    p = sub.add_parser("margin", help="delay margins: how much latency each controller tolerates",
+                       description="For each vehicle × controller × path: the largest Δ_f, the "
+                                   "largest Δ_η and the largest delay scale that keep RMSE within "
+                                   "the budget without divergence (0.5 ms / ×0.05 resolution).")
+    p.add_argument("config", nargs="?", default=None,
+                   help="optional margin config (TOML); the flags below override its keys")
+    p.add_argument("--vehicle", action="append", metavar="NAME|FILE",
+                   help="preset or vehicle file (repeatable; default: both presets)")
+    p.add_argument("--controllers", default=None, help="comma-separated (default: all five)")
+    p.add_argument("--paths", default=None, help="comma-separated (default: circle,figure8)")
+    p.add_argument("--margins", default=None,
+                   help="comma-separated of position_delay,mixer_delay,delay_scale (default all)")
+    p.add_argument("--budget-cm", type=float, default=None, help="RMSE budget, cm (default 5)")
+    p.add_argument("--compensators", default=None, choices=("known", "nominal"),
+                   help="known: estimates follow the plant (default); nominal: stay at Table 5.1")
+    p.add_argument("--duration", type=float, default=None, help="rollout length, s (default 10)")
+    p.add_argument("--delay-read", default=None, choices=("exact", "interpolate"),
+                   help="fractional-delay semantics (default exact)")
+    p.add_argument("--out", default=None, help="output folder (default: results/<name>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_margin)
+
+    p = sub.add_parser("bench", help="measure rollout throughput")
+    p.add_argument("--quick", action="store_true", help="a subset that finishes in about a minute")
+    p.add_argument("--out", default="results/bench.json", help="JSON output file")
+    p.add_argument("--vehicle", default=None, metavar="NAME|FILE",
+                   help="preset or vehicle file to fly (default: crazyflie)")
+    p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("identify", help="identify Δ_η, λ_η and the thrust scale from flight logs",
+                       description="Fit the simulator's delay line, motor lag, X-quad allocation "
+                                   "and rotational dynamics to logged motor commands, gyro and "
+                                   "accelerometer (multiple shooting; docs/model.md §8). Writes "
+                                   "identify.json, plant.toml and three plots.")
+    p.add_argument("config", help="identify config (TOML); see README 'Your vehicle'")
+    p.add_argument("--out", default=None, help="output folder (default: results/<config name>)")
+    p.add_argument("--evaluate", default=None, metavar="PLANT.toml",
+                   help="score this vehicle file on the config's logs instead of fitting")
+    p.add_argument("--no-progress", action="store_true", help="no progress lines")
+    p.set_defaults(func=_cmd_identify)
+
+    p = sub.add_parser("vehicle", help="print or check a vehicle file",
+                       description="Vehicle files are TOML with make_vehicle's keywords (SI), "
+                                   "optionally base = \"crazyflie\" for the rest.")
+    vsub = p.add_subparsers(dest="action", required=True)
+    q = vsub.add_parser("show", help="print a complete vehicle file for a preset or file")
+    q.add_argument("vehicle", metavar="NAME|FILE")
+    q.set_defaults(func=_cmd_vehicle)
+    q = vsub.add_parser("check", help="validate a vehicle file")
+    q.add_argument("vehicle", metavar="FILE")
+    q.set_defaults(func=_cmd_vehicle)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.devices is not None and args.devices < 1:
+        parser.error(f"--devices must be >= 1, got {args.devices}")
+    _configure_jax(args.devices, cache=not args.no_cache)
+    from dcjax.errors import DcjaxError
+
+    def _terminate(signum, _frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, _terminate)   # like Ctrl-C: finished chunks stay on disk
+
+    try:
+        return args.func(args)
+    except DcjaxError as exc:
+        print(f"dcjax: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("dcjax: interrupted; finished chunks are saved (use --resume)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,344 @@
+"""The closed loop and the one place that owns time.
+
+A rollout is a nested `jax.lax.scan` that mirrors the loop rates of seed Table 5.1: position
+ticks → attitude ticks → mixer (and rate-loop) ticks → physics steps. Each loop is
+sample-and-hold, so a slow loop computes only at its own rate. Within one instant the order is
+position → attitude → mixer → physics. The two transport delays are ring buffers in the carry:
+Δ_f on the attitude loop's input (in attitude ticks), Δ_η on the motors' input (in physics steps).
+
+Tracking error is accumulated inside the scan (sampled after every physics step), so a batch
+never stores traces; `rollout_trace` also returns the trace of a single rollout for plots.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from dcjax.model.attitude import AttitudeCommand, attitude_control
+from dcjax.model.controllers import Controller
+from dcjax.model.delay import (
+    arrival_ticks,
+    delay_line_prefill,
+    delay_line_push,
+    delay_line_read,
+    split_delay,
+)
+from dcjax.model.dynamics import INTEGRATORS, RigidBodyState
+from dcjax.model.flatness import flat_outputs
+from dcjax.model.mixer import MixerState, mix
+from dcjax.model.motors import switch_decays, switched_motor_response
+from dcjax.model.position import PositionState, position_control
+from dcjax.model.rate import RateState, rate_control
+from dcjax.model.rotation import matvec, rotation_to_quat
+from dcjax.model.trajectory import Trajectory, evaluate, position
+from dcjax.model.vehicle import (
+    GRAVITY,
+    Vehicle,
+    allocation_inverse,
+    allocation_matrix,
+    max_rotor_thrust,
+    wrench_from_thrusts,
+)
+from dcjax.sim.clock import SimConfig, loop_structure, max_delay_ticks
+
+
+@dataclasses.dataclass(frozen=True)
+class Metrics:
+    """Tracking metrics of one rollout (leaves gain a batch axis under vmap).
+
+    rmse: sqrt(mean_t |p - p_d|²), m; max_err: max_t |p - p_d|, m; diverged: error non-finite or
+    above the bound; diverged_at: first time it was, s (-1 when never).
+    """
+
+    rmse: jax.Array
+    max_err: jax.Array
+    diverged: jax.Array
+    diverged_at: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    Metrics, data_fields=["rmse", "max_err", "diverged", "diverged_at"], meta_fields=[]
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Trace:
+    """A single rollout sampled after every physics step: t (N,), pos, pos_d, vel (N, 3),
+    quat (N, 4), omega_b (N, 3) body rates, eta (N, 4) rotor thrusts, u (N, 4) delayed rotor
+    commands, command (N, 4) the mixer's output (before Δ_η, what a flight log records)."""
+
+    t: jax.Array
+    pos: jax.Array
+    pos_d: jax.Array
+    vel: jax.Array
+    quat: jax.Array
+    omega_b: jax.Array
+    eta: jax.Array
+    u: jax.Array
+    command: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    Trace, data_fields=["t", "pos", "pos_d", "vel", "quat", "omega_b", "eta", "u", "command"],
+    meta_fields=[]
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Carry:
+    """The whole scan carry: plant, loop memories, held outputs, delay lines, metrics, clock."""
+
+    body: RigidBodyState
+    eta: jax.Array
+    position_state: PositionState
+    rate_state: RateState
+    mixer_state: MixerState
+    command: AttitudeCommand     # attitude loop's held output
+    force_line: jax.Array        # Δ_f ring buffer: position-loop packets (its held output)
+    motor_line: jax.Array        # Δ_η ring buffer: mixer commands u (its held output)
+    motor_command: jax.Array     # u′, the delayed command in effect at the end of the last step
+    sum_sq: jax.Array
+    max_sq: jax.Array
+    diverged_at: jax.Array
+    step: jax.Array              # physics step index (int32, unbatched)
+
+
+jax.tree_util.register_dataclass(
+    Carry, data_fields=[f.name for f in dataclasses.fields(Carry)], meta_fields=[]
+)
+
+
+
+def reference_force(vehicle: Vehicle, traj: Trajectory, t):
+    """f̄ on the reference with zero error: m(p̈_d(t) - g), N."""
+    acc = evaluate(traj, t).acc
+    return vehicle.mass * (acc + jnp.zeros_like(acc).at[2].set(GRAVITY))
+
+
+def reference_body_state(traj: Trajectory, t) -> RigidBodyState:
+    """The rigid-body state exactly on the reference at time t (flatness gives q and ω)."""
+    ref = evaluate(traj, t)
+    r_d, omega_d, _, _ = flat_outputs(ref)
+    return RigidBodyState(pos=ref.pos, vel=ref.vel, quat=rotation_to_quat(r_d), omega_b=omega_d)
+
+
+def reference_rotor_thrusts(vehicle: Vehicle, traj: Trajectory, t):
+    """η that produce the reference wrench (m|p̈_d - g|, J ω̇_d + ω_d × J ω_d) at time t, N."""
+    _, omega, omega_dot, accel = flat_outputs(evaluate(traj, t))
+    j = vehicle.inertia
+    wrench = jnp.concatenate([(vehicle.mass * accel)[None],
+                              j * omega_dot + jnp.cross(omega, j * omega)])
+    return jnp.clip(matvec(allocation_inverse(vehicle), wrench), 0.0, max_rotor_thrust(vehicle))
+
+
+def reference_packet(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, t, dt_pos):
+    """The position loop's output at time t had the vehicle always flown exactly on the reference
+    (used to fill the delay line before t = 0, so a rollout has no start-up transient)."""
+    f_now, f_prev = reference_force(vehicle, traj, t), reference_force(vehicle, traj, t - dt_pos)
+    state = PositionState(integral=jnp.zeros_like(f_now), prev_force=f_prev,
+                          force_rate=(f_now - f_prev) / dt_pos)
+    packet, _ = position_control(vehicle, ctrl, evaluate(traj, t),
+                                 reference_body_state(traj, t), state, dt_pos)
+    return packet
+
+
+def _cast(tree, dtype):
+    return jax.tree.map(lambda x: jnp.asarray(x, dtype=dtype), tree)
+
+
+@dataclasses.dataclass(frozen=True)
+class Constants:
+    """Per-rollout constants, computed once outside the scan."""
+
+    alloc: jax.Array
+    alloc_inv: jax.Array
+    eta_max: jax.Array
+    decays: tuple          # motors' switch_decays at s = 0, dt/2, dt (the RK4 stage times)
+    delay_f: tuple         # Δ_f as the (whole, fraction) attitude ticks the read uses
+    delay_eta: tuple       # Δ_η read of the command in effect after a step's switch, steps
+
+
+jax.tree_util.register_dataclass(
+    Constants, data_fields=[f.name for f in dataclasses.fields(Constants)], meta_fields=[])
+
+
+def setup(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfig):
+    """Cast the inputs to the config's dtype and build the initial carry and the constants.
+
+    The vehicle starts exactly on the reference (position, velocity, attitude and rates from
+    flatness, rotors at the thrust it needs) and the delay lines hold the reference's past
+    samples, so a rollout has no start-up transient.
+    """
+    dtype = config.jnp_dtype
+    vehicle, ctrl, traj = _cast(vehicle, dtype), _cast(ctrl, dtype), _cast(traj, dtype)
+    loops = loop_structure(vehicle, config)
+    dt, dt_mix, dt_pos = config.dt, loops.dt_mixer, loops.dt_position
+    cap_f, cap_eta = config.position_delay_capacity, config.mixer_delay_capacity
+
+    # Delays in ticks of the consumer (attitude ticks for Δ_f, physics steps for Δ_η), clamped
+    # so a traced value can never read past the buffer (the boundary `check_delays` refuses
+    # such values with a clear error).
+    ticks_f = jnp.clip(vehicle.position_delay / loops.dt_attitude, 0.0,
+                       max_delay_ticks(cap_f, loops.attitudes_per_position))
+    ticks_eta = jnp.clip(vehicle.mixer_delay / dt, 0.0,
+                         max_delay_ticks(cap_eta, loops.steps_per_mixer))
+    if config.delay_read == "exact":
+        # Δ_f: the attitude loop samples, so a packet counts from its first tick after arrival.
+        # Δ_η: at step n the command sent n - Δ_η/dt steps ago arrives σ = frac·dt into the
+        # step; before it the previous command (one whole step further back) is in effect.
+        # σ = 0 (whole ticks) gives the held case exactly, and σ stays differentiable.
+        delay_f = arrival_ticks(ticks_f)
+        whole, frac = split_delay(ticks_eta)
+        delay_eta = (whole, jnp.zeros_like(frac))
+        switch_at = frac * dt
+    else:
+        delay_f = split_delay(ticks_f)
+        delay_eta = split_delay(ticks_eta)
+        switch_at = jnp.zeros_like(ticks_eta)
+    consts = Constants(
+        alloc=allocation_matrix(vehicle), alloc_inv=allocation_inverse(vehicle),
+        eta_max=max_rotor_thrust(vehicle),
+        decays=tuple(switch_decays(vehicle.motor_gain, s, switch_at) for s in (0.0, 0.5 * dt, dt)),
+        delay_f=delay_f, delay_eta=delay_eta)
+
+    sample_times_f = -jnp.arange(cap_f).astype(dtype) * dt_pos
+    history_f = jax.vmap(lambda t: reference_packet(vehicle, ctrl, traj, t, dt_pos))(
+        sample_times_f)
+    sample_times_eta = -jnp.arange(cap_eta).astype(dtype) * dt_mix
+    history_eta = jax.vmap(lambda t: reference_rotor_thrusts(vehicle, traj, t))(sample_times_eta)
+    motor_line = delay_line_prefill(history_eta, cap_eta)
+    zero = jnp.zeros((), dtype)
+    body0 = reference_body_state(traj, zero)
+    f0, f_prev = reference_force(vehicle, traj, zero), reference_force(vehicle, traj, -dt_pos)
+    u0 = reference_rotor_thrusts(vehicle, traj, zero)
+    wrench0 = matvec(consts.alloc, u0)
+    carry = Carry(
+        body=body0, eta=u0,
+        position_state=PositionState(integral=jnp.zeros(3, dtype), prev_force=f_prev,
+                                     force_rate=(f0 - f_prev) / dt_pos),
+        rate_state=RateState(integral=jnp.zeros(3, dtype),
+                             prev_err=(1.0 - ctrl.use_flatness) * body0.omega_b),
+        mixer_state=MixerState(prev_torque=wrench0[1:], torque_rate=jnp.zeros(3, dtype)),
+        command=attitude_control(history_f[0], body0),
+        force_line=delay_line_prefill(history_f, cap_f),
+        motor_line=motor_line,
+        # in effect just before t = 0: the command one whole step older than the first read
+        motor_command=delay_line_read(motor_line, 0, (delay_eta[0] + 1, delay_eta[1]),
+                                      loops.steps_per_mixer),
+        sum_sq=zero, max_sq=zero, diverged_at=-jnp.ones((), dtype),
+        step=jnp.zeros((), jnp.int32),
+    )
+    return (vehicle, ctrl, traj), carry, consts
+
+
+def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfig,
+              record: bool, excitation=None):
+    (vehicle, ctrl, traj), carry, consts = setup(vehicle, ctrl, traj, config)
+    dtype = config.jnp_dtype
+    loops = loop_structure(vehicle, config)
+    dt, dt_mix, dt_pos = config.dt, loops.dt_mixer, loops.dt_position
+    alloc_inv, eta_max, decays = consts.alloc_inv, consts.eta_max, consts.decays
+    integrate = INTEGRATORS[config.integrator]
+    bound_sq = config.divergence_bound**2
+
+    def physics_step(c: Carry, _):
+        # The command in effect at this step's start is the one in effect at the last step's
+        # end (carried, so one read per step); it matters only when a switch falls inside.
+        u_start = c.motor_command
+        u_delayed = delay_line_read(c.motor_line, c.step, consts.delay_eta,
+                                    loops.steps_per_mixer)
+        # the mixer's command held over this step, before Δ_η (recorded only)
+        sent = (delay_line_read(c.motor_line, c.step, (0, jnp.zeros((), dtype)),
+                                loops.steps_per_mixer) if record else None)
+
+        def wrench_at(stage):
+            eta = switched_motor_response(c.eta, u_start, u_delayed, decays[stage])
+            w = wrench_from_thrusts(vehicle, eta)
+            return w[0], w[1:]
+
+        body = integrate(vehicle, c.body, wrench_at, dt, config.flapping)
+        eta = switched_motor_response(c.eta, u_start, u_delayed, decays[2])
+        step = c.step + 1
+        t = step.astype(dtype) * dt
+        p_d = position(traj, t)
+        sq = jnp.sum((body.pos - p_d) ** 2)
+        bad = ~(sq <= bound_sq)        # also true for NaN
+        diverged_at = jnp.where((c.diverged_at < 0) & bad, t, c.diverged_at)
+        c = dataclasses.replace(c, body=body, eta=eta, motor_command=u_delayed,
+                                sum_sq=c.sum_sq + sq,
+                                max_sq=jnp.maximum(c.max_sq, sq), diverged_at=diverged_at,
+                                step=step)
+        if record:
+            out = Trace(t=t, pos=body.pos, pos_d=p_d, vel=body.vel, quat=body.quat,
+                        omega_b=body.omega_b, eta=eta, u=u_delayed, command=sent)
+        else:
+            out = None
+        return c, out
+
+    def mixer_tick(c: Carry, _):
+        torque, rate_state = rate_control(vehicle, ctrl, c.command, c.body.omega_b, c.rate_state,
+                                          dt_mix)
+        u, mixer_state = mix(ctrl, c.command, c.body.quat, torque, alloc_inv, eta_max,
+                             c.mixer_state, dt_mix)
+        if excitation is not None:
+            u = jnp.clip(u + excitation[c.step // loops.steps_per_mixer], 0.0, eta_max)
+        line = delay_line_push(c.motor_line, c.step // loops.steps_per_mixer, u)
+        c = dataclasses.replace(c, motor_line=line, rate_state=rate_state, mixer_state=mixer_state)
+        return jax.lax.scan(physics_step, c, length=loops.steps_per_mixer,
+                            unroll=config.unroll_inner)
+
+    def attitude_tick(c: Carry, _):
+        packet = delay_line_read(c.force_line, c.step // loops.steps_per_attitude,
+                                 consts.delay_f, loops.attitudes_per_position)
+        c = dataclasses.replace(c, command=attitude_control(packet, c.body))
+        return jax.lax.scan(mixer_tick, c, length=loops.mixers_per_attitude,
+                            unroll=config.unroll_inner)
+
+    def position_tick(c: Carry, _):
+        t = c.step.astype(dtype) * dt
+        packet, position_state = position_control(vehicle, ctrl, evaluate(traj, t), c.body,
+                                                  c.position_state, dt_pos)
+        line = delay_line_push(c.force_line, c.step // loops.steps_per_position, packet)
+        c = dataclasses.replace(c, force_line=line, position_state=position_state)
+        return jax.lax.scan(attitude_tick, c, length=loops.attitudes_per_position)
+
+    body = jax.checkpoint(position_tick) if config.checkpoint else position_tick
+    carry, trace = jax.lax.scan(body, carry, length=loops.position_ticks)
+    rmse = jnp.sqrt(carry.sum_sq / loops.n_steps)
+    metrics = Metrics(rmse=rmse, max_err=jnp.sqrt(carry.max_sq),
+                      diverged=(carry.diverged_at >= 0) | ~jnp.isfinite(rmse),
+                      diverged_at=carry.diverged_at)
+    if record:
+        trace = jax.tree.map(lambda x: x.reshape((loops.n_steps,) + x.shape[4:]), trace)
+    return metrics, trace
+
+
+def rollout(vehicle: Vehicle, ctrl: Controller, traj: Trajectory,
+            config: SimConfig = SimConfig()) -> Metrics:
+    """Fly one rollout and return its tracking metrics (pure; jit/vmap/grad it freely).
+
+    Args:
+        vehicle: the plant, including its true delays (a `Vehicle` pytree).
+        ctrl: controller gains, switches and compensator estimates (a `Controller` pytree).
+        traj: the reference (a `Trajectory` pytree).
+        config: static settings (a hashable `SimConfig`).
+    """
+    return _simulate(vehicle, ctrl, traj, config, record=False)[0]
+
+
+def rollout_trace(vehicle: Vehicle, ctrl: Controller, traj: Trajectory,
+                  config: SimConfig = SimConfig(), excitation=None) -> tuple[Metrics, Trace]:
+    """Like `rollout`, also returning the trace sampled after every physics step.
+
+    excitation: optional (mixer ticks, 4) rotor thrusts (N) added to the mixer's output before
+    its clip, as a system-identification flight injects a test signal (`dcjax.sysid.synthetic`).
+    """
+    return _simulate(vehicle, ctrl, traj, config, record=True, excitation=excitation)
+
+
+def stack(items):
+    """Stack a list of same-structure pytrees along a new leading batch axis."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *items)

@@ -1,0 +1,164 @@
+"""The one builder of compiled batch programs: jit, vmap, shard over the local devices, pad, chunk.
+
+Every command (sweep, tune, reproduce, bench, margin, identify) runs its batches through here,
+so any batch size works on any device count: a batch is padded (with copies of its last row)
+to a multiple of the device count — and, when a caller asks, to a fixed size so that every
+chunk reuses one executable — and the padding is cut off the results.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import numpy as np
+
+from dcjax.sim.clock import SimConfig, check_delays
+from dcjax.sim.closed_loop import rollout, rollout_trace
+
+
+def devices_of(devices=None) -> tuple:
+    """The devices a batch is sharded over: the given ones, or every local device."""
+    devices = tuple(devices) if devices is not None else tuple(jax.local_devices())
+    if not devices:
+        raise ValueError("no devices to run on")
+    return devices
+
+
+def batch_size(tree) -> int:
+    """The leading (batch) axis length shared by every leaf of `tree`."""
+    sizes = {np.shape(x)[0] for x in jax.tree.leaves(tree)}
+    if len(sizes) != 1:
+        raise ValueError(f"every leaf needs the same leading batch axis, got sizes {sorted(sizes)}")
+    return sizes.pop()
+
+
+def padded_size(n: int, n_devices: int, at_least: int = 0) -> int:
+    """The smallest multiple of n_devices that is >= max(n, at_least)."""
+    size = max(n, at_least, 1)
+    return -(-size // n_devices) * n_devices
+
+
+def pad_rows(tree, size: int):
+    """`tree` with its batch axis padded to `size` rows by repeating the last row (NumPy)."""
+    def pad(x):
+        x = np.asarray(x)
+        extra = size - x.shape[0]
+        return x if extra == 0 else np.concatenate([x, np.repeat(x[-1:], extra, axis=0)])
+
+    return jax.tree.map(pad, tree)
+
+
+def take_rows(tree, rows):
+    return jax.tree.map(lambda x: np.asarray(x)[rows], tree)
+
+
+def batch_sharding(devices):
+    """Sharding of a batch axis over `devices` (a 1-D mesh), and the replicated sharding."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.array(devices), ("batch",))
+    return NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
+
+
+def sharded_jit(fn, batched: tuple[bool, ...], devices=None, replicated_out: bool = True):
+    """jit `fn` with the leading axis of each argument flagged in `batched` sharded over the
+    devices and the other arguments replicated (e.g. the parameters of a gradient). The batched
+    arguments' length must be a multiple of the device count (see `padded_size`)."""
+    devices = devices_of(devices)
+    shard, repl = batch_sharding(devices)
+    return jax.jit(fn, in_shardings=tuple(shard if b else repl for b in batched),
+                   out_shardings=repl if replicated_out else shard,
+                   compiler_options=compiler_options(devices))
+
+
+# XLA's CPU backend has two code generators for its fusions. The newer "fusion emitters" (this
+# jaxlib's default) build the closed loop in ~1.5x the time and run it slower: paired on 2
+# devices (README "Performance", round 2), Comb. DC's forward program compiles in 3.6-4.2 s
+# instead of 5.4-6.3 s and runs +4 % to +18 % faster at batch 256-16 384, the 4-parameter
+# forward-mode gradient +52-58 %, the Monte-Carlo sweep +24 %, with the same RMSE (float32
+# round-off). So every program here asks for the older one.
+EMITTERS_OFF = {"xla_cpu_use_fusion_emitters": False}
+# It also hands small batched dots and reductions to YNNPACK, one library call each. Since the
+# delay lines are read by an elementwise select-and-sum (`dcjax.model.delay`), those calls only slow
+# the closed loop down: with them on it ran x1.00 at batch 2, -31 % at 32 and -39 % at 256
+# (Comb. DC, 2 devices; at 256 they used to win), the forward-mode gradient -39 % at 256;
+# reverse mode and the NanoBench identification within noise (README "Performance", round 2).
+# So every program turns them off.
+YNN_OFF = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+@functools.lru_cache(maxsize=None)
+def _accepts(options: tuple) -> bool:
+    """Whether this jaxlib's compiler knows these options (older ones do not: then none)."""
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=dict(options)).lower(1.0).compile()
+        return True
+    except Exception:  # noqa: BLE001 - "No such compile option" on older jaxlibs
+        return False
+
+
+def compiler_options(devices) -> dict | None:
+    """XLA options for a program on `devices`: `EMITTERS_OFF` and `YNN_OFF`, each only where
+    the devices are CPUs and this jaxlib knows it."""
+    if any(d.platform != "cpu" for d in devices):
+        return None
+    options = {k: v for k, v in {**EMITTERS_OFF, **YNN_OFF}.items() if _accepts(((k, v),))}
+    return options or None
+
+
+def jit(fn, **kwargs):
+    """`jax.jit(fn, **kwargs)` with the `compiler_options` of the default device. It asks JAX
+    for the devices, so call it once JAX is configured (never at import)."""
+    return jax.jit(fn, compiler_options=compiler_options(jax.devices()[:1]), **kwargs)
+
+
+@functools.lru_cache(maxsize=None)
+def single_rollout_program(trace: bool):
+    """jit(rollout) or jit(rollout_trace) for one rollout (config static) on the default device,
+    built on first use (after JAX is configured) and shared by the API and the synthetic logs."""
+    return jit(rollout_trace if trace else rollout, static_argnames=("config",))
+
+
+@functools.lru_cache(maxsize=None)
+def rollout_program(config: SimConfig, trace: bool, devices: tuple):
+    """jit(vmap(rollout)) for `config`, inputs and outputs sharded over `devices` (cached, so a
+    new batch of the same shape never compiles again)."""
+    fn = functools.partial(rollout_trace if trace else rollout, config=config)
+    shard, _ = batch_sharding(devices)
+    return jax.jit(jax.vmap(fn), in_shardings=shard, out_shardings=shard,
+                   compiler_options=compiler_options(devices)), shard
+
+
+def run_batch(vehicles, ctrls, trajs, config: SimConfig = SimConfig(), *, trace: bool = False,
+              devices=None, chunk_size: int | None = None, pad_to: int = 0, progress=None):
+    """Fly a batch of rollouts (every leaf has a leading batch axis) and return NumPy results.
+
+    Args:
+        vehicles, ctrls, trajs: stacked pytrees of one batch size n (NumPy or JAX arrays).
+        config: static settings; the plant delays must fit its ring buffers (checked).
+        trace: also return the `Trace` of every rollout (memory grows with the horizon).
+        devices: devices to shard over (default: every local device).
+        chunk_size: rollouts per compiled call (default: the whole batch in one call).
+        pad_to: pad every call to at least this many rollouts, so that batches of different
+            sizes share one executable (e.g. the chunks of a sweep, the rounds of a bisection).
+        progress: called with the number of rollouts finished after each call.
+
+    Returns:
+        `Metrics` of NumPy arrays (n,), or (Metrics, Trace) with trace=True.
+    """
+    check_delays(vehicles, config)
+    devices = devices_of(devices)
+    n = batch_size((vehicles, ctrls, trajs))
+    chunk = n if chunk_size is None else max(1, int(chunk_size))
+    size = padded_size(min(chunk, n), len(devices), pad_to)
+    program, shard = rollout_program(config, trace, devices)
+    parts = []
+    for start in range(0, n, chunk):
+        rows = np.arange(start, min(start + chunk, n))
+        args = pad_rows(take_rows((vehicles, ctrls, trajs), rows), size)
+        out = program(*jax.device_put(args, shard))
+        parts.append(jax.tree.map(lambda x, m=len(rows): np.asarray(x)[:m], out))
+        if progress is not None:
+            progress(len(rows))
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)

@@ -1,0 +1,203 @@
+"""Flight logs at the boundary: a CSV log read into SI units, validated row by row.
+
+The first piece of identifying a vehicle's actuation delay and motor lag from its logs (the
+`dcjax identify` of issue 10, not built yet): it maps a log's columns to what the model needs —
+time, body rates, body specific force, per-motor commands, battery voltage, attitude and
+position — in SI units, and refuses a log it cannot trust, naming the file, the column and
+the rows. A row is never skipped silently.
+
+Formats: `"nanobench"` (NanoBench's Crazyflie 2.1 logs: accelerometer in g, Vicon quaternion
+scalar-last, PWM commands 0-65535), or a `columns` table of the same keys for other CSV logs.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+
+import numpy as np
+
+from dcjax.errors import DcjaxError, check_keys
+from dcjax.model.vehicle import GRAVITY
+
+# What the model needs, and the NanoBench column(s) it comes from.
+NANOBENCH = {
+    "t": ("t",),
+    "gyro": ("imu_gyro_x", "imu_gyro_y", "imu_gyro_z"),
+    "acc": ("imu_acc_x", "imu_acc_y", "imu_acc_z"),
+    "motors": ("motor_motor_m1", "motor_motor_m2", "motor_motor_m3", "motor_motor_m4"),
+    "vbat": ("pwr_pm_vbat",),
+    "quat": ("qw", "qx", "qy", "qz"),          # stored scalar-last in the file; read scalar-first
+    "pos": ("px", "py", "pz"),
+}
+FORMATS = {"nanobench": {"columns": NANOBENCH, "acc_unit": "g"}}
+ACC_UNITS = {"g": GRAVITY, "m/s2": 1.0}
+# Plausible ranges in SI units: beyond them a column is in other units or broken.
+LIMITS = {"gyro": (-35.0, 35.0, "rad/s (a 2000 deg/s gyro)"),
+          "acc": (-16 * GRAVITY, 16 * GRAVITY, "m/s² (a 16 g accelerometer)"),
+          "motors": (0.0, 65535.0, "command units (PWM 0-65535)"),
+          "vbat": (2.5, 5.0, "V (one LiPo cell)")}
+QUAT_NORM_TOL = 1e-2
+MAX_ROWS_NAMED = 5
+
+
+@dataclasses.dataclass(frozen=True)
+class FlightLog:
+    """One log in SI units (NumPy arrays, one row per sample).
+
+    Attributes:
+        path: the file.
+        t: s from the first row, (N,), strictly increasing.
+        gyro_b: body rates, rad/s, (N, 3).
+        acc_b: body specific force (accelerometer), m/s², (N, 3).
+        motors: per-motor commands in the log's units, (N, 4).
+        vbat: battery voltage, V, (N,).
+        quat: attitude, unit quaternion (w, x, y, z), body → world, (N, 4).
+        pos: position, world, m, (N, 3).
+        flight: (first, stop) rows of the longest run with every motor commanded (> 0).
+    """
+
+    path: str
+    t: np.ndarray
+    gyro_b: np.ndarray
+    acc_b: np.ndarray
+    motors: np.ndarray
+    vbat: np.ndarray
+    quat: np.ndarray
+    pos: np.ndarray
+    flight: tuple
+
+
+def _rows(mask) -> str:
+    """Data rows (1-based, after the header, as a spreadsheet shows them) of a mask."""
+    idx = np.nonzero(mask)[0]
+    shown = ", ".join(str(i + 2) for i in idx[:MAX_ROWS_NAMED])
+    more = f" and {len(idx) - MAX_ROWS_NAMED} more" if len(idx) > MAX_ROWS_NAMED else ""
+    return f"row{'s' if len(idx) > 1 else ''} {shown}{more}"
+
+
+def _read_csv(path: str):
+    try:
+        with open(path, newline="") as f:
+            reader = csv.reader(f)
+            header = next(reader, None)
+            body = list(reader)
+    except FileNotFoundError as exc:
+        raise DcjaxError(f"flight log {path!r} does not exist") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DcjaxError(f"flight log {path!r} cannot be read: {exc}") from exc
+    if not header:
+        raise DcjaxError(f"flight log {path!r} is empty")
+    return header, body
+
+
+def _column(path, header, body, name):
+    k = header.index(name)
+    out = np.empty(len(body))
+    for r, row in enumerate(body):
+        try:
+            out[r] = float(row[k]) if k < len(row) and row[k].strip() else np.nan
+        except ValueError:
+            raise DcjaxError(f"flight log {path!r}: column {name!r}, row {r + 2}: "
+                             f"{row[k]!r} is not a number") from None
+    return out
+
+
+def longest_run(mask) -> tuple[int, int]:
+    """(first, stop) of the longest run of True in a boolean array ((0, 0) if none)."""
+    best, start = (0, 0), None
+    for i, v in enumerate(np.append(mask, False)):
+        if v and start is None:
+            start = i
+        elif not v and start is not None:
+            if i - start > best[1] - best[0]:
+                best = (start, i)
+            start = None
+    return best
+
+
+def _kept_rows(path, t, start, stop):
+    """Rows with start <= t - t[0] <= stop (all rows when both are None)."""
+    keep = np.ones(t.shape, bool)
+    if start is None and stop is None:
+        return keep
+    if not np.isfinite(t[0]):
+        raise DcjaxError(f"flight log {path!r}: the first row's time is not a number, so "
+                         f"start/stop cannot be applied")
+    rel = t - t[0]
+    if start is not None:
+        keep &= rel >= start
+    if stop is not None:
+        keep &= rel <= stop
+    if keep.sum() < 2:
+        raise DcjaxError(f"flight log {path!r}: start = {start}, stop = {stop} keep "
+                         f"{int(keep.sum())} row(s); the log spans {np.nanmax(rel):.3f} s")
+    return keep
+
+
+def load_log(path: str, fmt: str = "nanobench", columns: dict | None = None,
+             acc_unit: str | None = None, start: float | None = None,
+             stop: float | None = None) -> FlightLog:
+    """Read and validate a flight log. Raises DcjaxError naming the file, column and rows for
+    missing columns, non-numbers, NaNs, time that does not increase, values out of a plausible
+    range (wrong units), a quaternion that is not unit, and a log with no flight segment.
+
+    start, stop: keep only the rows with start <= t - t_first <= stop (s), e.g. to cut off a
+    corrupted tail; the checks then apply to the rows kept. Row numbers stay the file's.
+    """
+    if columns is None:
+        if fmt not in FORMATS:
+            raise DcjaxError(f"format must be one of {sorted(FORMATS)} or a [columns] table, "
+                             f"got {fmt!r}")
+        columns, acc_unit = FORMATS[fmt]["columns"], acc_unit or FORMATS[fmt]["acc_unit"]
+    check_keys("[columns]", columns, NANOBENCH)
+    acc_unit = acc_unit or "m/s2"
+    if acc_unit not in ACC_UNITS:
+        raise DcjaxError(f"acc_unit must be one of {sorted(ACC_UNITS)}, got {acc_unit!r}")
+    header, body = _read_csv(path)
+    wanted = {key: tuple(columns.get(key, NANOBENCH[key])) for key in NANOBENCH}
+    missing = [c for cols in wanted.values() for c in cols if c not in header]
+    if missing:
+        raise DcjaxError(f"flight log {path!r} lacks column(s) {missing}")
+    if not body:
+        raise DcjaxError(f"flight log {path!r} has a header but no rows")
+    data = {key: np.stack([_column(path, header, body, c) for c in cols], axis=-1)
+            for key, cols in wanted.items()}
+    keep = _kept_rows(path, data["t"][:, 0], start, stop)
+    for key, cols in wanted.items():
+        arr = data[key]
+        for j, c in enumerate(cols):
+            bad = ~np.isfinite(arr[:, j]) & keep
+            if np.any(bad):
+                raise DcjaxError(f"flight log {path!r}: column {c!r} is empty or NaN at "
+                                 f"{_rows(bad)}")
+        data[key] = arr
+    first_row = int(np.argmax(keep))
+    data = {key: arr[keep] for key, arr in data.items()}
+    _rows_from = lambda mask: _rows(np.concatenate([np.zeros(first_row, bool), mask]))  # noqa: E731
+    t = data["t"][:, 0]
+    step = np.diff(t)
+    if np.any(step <= 0):
+        raise DcjaxError(f"flight log {path!r}: column {wanted['t'][0]!r} must increase "
+                         f"strictly; it does not at {_rows_from(np.append(step <= 0, False))}")
+    data["acc"] = data["acc"] * ACC_UNITS[acc_unit]
+    for key, (low, high, unit) in LIMITS.items():
+        arr = data[key].reshape(len(t), -1)
+        for j, c in enumerate(wanted[key]):
+            out = (arr[:, j] < low) | (arr[:, j] > high)
+            if np.any(out):
+                raise DcjaxError(f"flight log {path!r}: column {c!r} is outside [{low:g}, "
+                                 f"{high:g}] {unit} at {_rows_from(out)} (values "
+                                 f"{arr[out, j][:3].tolist()}): check its units")
+    norm = np.linalg.norm(data["quat"], axis=1)
+    off = np.abs(norm - 1.0) > QUAT_NORM_TOL
+    if np.any(off):
+        raise DcjaxError(f"flight log {path!r}: quaternion {list(wanted['quat'])} is not unit at "
+                         f"{_rows_from(off)} (norm {norm[off][:3].tolist()})")
+    flight = longest_run(np.all(data["motors"] > 0, axis=1))
+    if flight[1] - flight[0] < 2:
+        raise DcjaxError(f"flight log {path!r} has no flight segment: no two consecutive rows "
+                         f"with every motor command > 0 in {list(wanted['motors'])}")
+    return FlightLog(path=path, t=t - t[0], gyro_b=data["gyro"], acc_b=data["acc"],
+                     motors=data["motors"], vbat=data["vbat"][:, 0], quat=data["quat"],
+                     pos=data["pos"], flight=flight)
