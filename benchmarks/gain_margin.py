@@ -20,9 +20,9 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     parser.add_argument("--out", default="results/gain_margin.json")
     args = parser.parse_args(argv)
-    from dcjax.commands.cli import _configure_jax
+    from dcjax.sim.runner import configure_jax
 
-    _configure_jax(None, cache=True)
+    configure_jax(None, cache=True)
     import numpy as np
 
     import dcjax

@@ -21,24 +21,24 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results/identify_kinks.json")
     args = parser.parse_args(argv)
-    from dcjax.commands.cli import _configure_jax
+    from dcjax.sim.runner import configure_jax
 
-    _configure_jax(1, cache=True)
+    configure_jax(1, cache=True)
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from dcjax.commands.identify import (
+    from dcjax.commands.identify import parse_identify
+    from dcjax.model.vehicle import crazyflie
+    from dcjax.sysid import shooting
+    from dcjax.sysid.fit import (
         DELAY_UNIT,
         channel_variance,
         estimates,
         hover_scale,
         make_programs,
-        parse_identify,
         theta_at,
     )
-    from dcjax.model.vehicle import crazyflie
-    from dcjax.sysid import shooting
     from dcjax.sysid.synthetic import synthetic_log
 
     jax.config.update("jax_enable_x64", True)

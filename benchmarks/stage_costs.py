@@ -124,7 +124,7 @@ def main(argv=None):
     import jax
     import jax.numpy as jnp
 
-    from dcjax.commands.bench import _inputs
+    from dcjax.commands.bench import bench_inputs
     from dcjax.model.vehicle import crazyflie
     from dcjax.sim import runner
     from dcjax.sim.clock import SimConfig, loop_structure
@@ -133,7 +133,7 @@ def main(argv=None):
     config = SimConfig(duration=1.0)
     loops = loop_structure(crazyflie(), config)
     device = jax.devices()[:1]
-    vehicles, ctrls, trajs = _inputs(args.batch, "float32", args.controller)
+    vehicles, ctrls, trajs = bench_inputs(args.batch, "float32", args.controller)
     carries, consts = jax.jit(jax.vmap(lambda v, c, t: setup(v, c, t, config)[1:]))(
         vehicles, ctrls, trajs)
     inputs = (vehicles, ctrls, trajs, carries, consts)

@@ -28,9 +28,9 @@ def main(argv=None):
     parser.add_argument("--out", default="results/tune_vs_grid.json")
     args = parser.parse_args(argv)
 
-    from dcjax.commands.cli import _configure_jax
+    from dcjax.sim.runner import configure_jax
 
-    _configure_jax(None, cache=True)
+    configure_jax(None, cache=True)
     import numpy as np
 
     from dcjax.commands.sweep import parse_sweep, run_sweep

@@ -14,30 +14,20 @@ Quick start::
 
 from dcjax.commands.vehicle_file import load_vehicle, vehicle_toml
 from dcjax.errors import DcjaxError
-from dcjax.model.controllers import (
-                               CONTROLLER_LABELS,
-                               CONTROLLER_NAMES,
-                               Controller,
-                               GainSet,
-                               casc_pid,
-                               comb_dc,
-                               controller,
-                               diff_flat,
-                               lead_times,
-                               mixer_dc,
-                               pos_dc,
-)
+from dcjax.model.controllers import (CONTROLLER_LABELS, CONTROLLER_NAMES, Controller, GainSet,
+                                     casc_pid, comb_dc, controller, diff_flat, lead_times,
+                                     mixer_dc, pos_dc)
 from dcjax.model.trajectory import Trajectory, circle, figure_eight, hover, make_trajectory
 from dcjax.model.vehicle import Vehicle, crazyflie, intel_aero, make_vehicle
 from dcjax.sim.api import batch_summary, rollout_batch, simulate, simulate_trace
 from dcjax.sim.clock import SimConfig, check_delays
 from dcjax.sim.closed_loop import Metrics, Trace, rollout, rollout_trace, stack
 
-__version__ = "0.1.0"
+__version__ = "0.3.0"   # CHANGELOG.md names each release
 
 __all__ = [
-    "CONTROLLER_LABELS", "CONTROLLER_NAMES", "Controller", "batch_summary", "DcjaxError", "GainSet", "Metrics",
-    "SimConfig", "Trace", "Trajectory", "Vehicle", "casc_pid", "check_delays", "circle",
+    "CONTROLLER_LABELS", "CONTROLLER_NAMES", "Controller", "batch_summary", "DcjaxError",
+    "GainSet", "Metrics", "SimConfig", "Trace", "Trajectory", "Vehicle", "casc_pid", "check_delays", "circle",
     "comb_dc", "controller", "crazyflie", "diff_flat", "figure_eight", "hover", "intel_aero",
     "lead_times", "load_vehicle", "make_trajectory", "make_vehicle", "mixer_dc", "pos_dc",
     "rollout", "rollout_batch", "rollout_trace", "simulate", "simulate_trace", "stack",

@@ -35,9 +35,9 @@ def test_numpy_and_python_loop_baselines_match_dcjax_in_float64():
 def _numba_baseline():
     pytest.importorskip("numba", reason="numba is the optional [bench] extra "
                         "(pip install -e '.[bench]'); the compiled baseline needs it")
-    from benchmarks import numba_baseline
+    from dcjax.sim import baseline_numba
 
-    return numba_baseline
+    return baseline_numba
 
 
 def _all_controllers(dtype):

@@ -18,7 +18,8 @@ from hypothesis import strategies as st
 
 import dcjax
 from dcjax import DcjaxError, SimConfig
-from dcjax.commands.config import parse_range, parse_trajectory_set, provenance
+from dcjax.commands.config import parse_range, parse_trajectory_set
+from dcjax.commands.outputs import provenance
 from dcjax.commands.sweep import parse_sweep, run_sweep
 from dcjax.commands.tune import compile_loss, make_loss, parse_tune
 from dcjax.commands.vehicle_file import load_vehicle, vehicle_toml
@@ -93,7 +94,7 @@ def test_a_bad_vehicle_file_names_the_file_the_key_and_the_value(tmp_path, what,
 
 
 def test_vehicle_cli_shows_checks_and_refuses_with_one_error_line(tmp_path):
-    cli = [sys.executable, "-m", "dcjax.commands.cli"]
+    cli = [sys.executable, "-m", "dcjax"]
     shown = subprocess.run(cli + ["vehicle", "show", "intel_aero"], capture_output=True,
                            text=True, cwd=REPO, timeout=120)
     assert shown.returncode == 0

@@ -13,18 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dcjax.commands.identify import (
-    channel_variance,
-    grid_program,
-    hover_scale,
-    identify,
-    identify_each,
-    load_identify,
-    make_programs,
-    parse_identify,
-    read_logs,
-    theta_at,
-)
+from dcjax.commands.identify import identify, load_identify, parse_identify
 from dcjax.errors import DcjaxError
 from dcjax.model.controllers import controller, known_compensation
 from dcjax.model.dynamics import flapping_torque
@@ -33,6 +22,15 @@ from dcjax.model.vehicle import crazyflie
 from dcjax.sim.clock import SimConfig, capacities_for_all
 from dcjax.sim.closed_loop import rollout_trace
 from dcjax.sysid import shooting
+from dcjax.sysid.fit import (
+    channel_variance,
+    grid_program,
+    hover_scale,
+    identify_each,
+    make_programs,
+    read_logs,
+    theta_at,
+)
 from dcjax.sysid.synthetic import band_limited_noise, firmware_lowpass, synthetic_log
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
@@ -292,7 +290,7 @@ grid = {{ mixer_delay = {{ start = 0.0, stop = 0.02, num = 3 }}, motor_time_cons
     out = tmp_path / "out"
     env = dict(os.environ)
     run = lambda *args: subprocess.run(  # noqa: E731
-        [sys.executable, "-m", "dcjax.commands.cli", "--devices", "1", "identify", str(cfg), "--out",
+        [sys.executable, "-m", "dcjax", "--devices", "1", "identify", str(cfg), "--out",
          str(out), "--no-progress", *args], capture_output=True, text=True, env=env, timeout=300)
     done = run()
     assert done.returncode == 0, done.stderr

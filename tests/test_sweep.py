@@ -116,7 +116,7 @@ def test_kill_minus_9_mid_sweep_then_resume_equals_uninterrupted(tmp_path):
     cfg = _write(tmp_path, SMALL.replace("duration = 1.0", "duration = 2.0")
                  .replace("chunk_size = 6", "chunk_size = 2"))
     env = dict(os.environ, XLA_FLAGS=ONE_DEVICE_XLA_FLAGS)
-    cmd = [sys.executable, "-m", "dcjax.commands.cli", "--devices", "1", "--no-cache", "sweep", cfg,
+    cmd = [sys.executable, "-m", "dcjax", "--devices", "1", "--no-cache", "sweep", cfg,
            "--no-progress"]
     out_killed = str(tmp_path / "killed")
     proc = subprocess.Popen(cmd + ["--out", out_killed], env=env, cwd=REPO,
@@ -157,7 +157,7 @@ def test_two_processes_with_jax_distributed_equal_one_process(tmp_path):
     cfg = _write(tmp_path, SMALL.replace('vehicles = ["crazyflie", "intel_aero"]',
                                          'vehicles = ["crazyflie"]'))
     base_env = dict(os.environ, XLA_FLAGS=ONE_DEVICE_XLA_FLAGS)
-    cmd = [sys.executable, "-m", "dcjax.commands.cli", "--devices", "1", "sweep", cfg,
+    cmd = [sys.executable, "-m", "dcjax", "--devices", "1", "sweep", cfg,
            "--no-progress"]
     single = subprocess.run(cmd + ["--out", str(tmp_path / "one")], env=base_env, cwd=REPO,
                             capture_output=True, timeout=600)

@@ -126,12 +126,12 @@ def test_batch_summary_excludes_and_counts_diverged():
 def test_cli_prints_the_message_without_traceback_and_exits_nonzero(tmp_path):
     cfg = tmp_path / "bad.toml"
     cfg.write_text('vehicles = ["crazyflie"]\ncontrolers = ["comb_dc"]\n')
-    out = subprocess.run([sys.executable, "-m", "dcjax.commands.cli", "--no-cache", "sweep", str(cfg)],
+    out = subprocess.run([sys.executable, "-m", "dcjax", "--no-cache", "sweep", str(cfg)],
                          capture_output=True, text=True, cwd=REPO, timeout=120)
     assert out.returncode == 2
     assert "did you mean 'controllers'" in out.stderr
     assert "Traceback" not in out.stderr
-    missing = subprocess.run([sys.executable, "-m", "dcjax.commands.cli", "--no-cache", "tune",
+    missing = subprocess.run([sys.executable, "-m", "dcjax", "--no-cache", "tune",
                               str(tmp_path / "nope.toml")], capture_output=True, text=True,
                              cwd=REPO, timeout=120)
     assert missing.returncode == 2 and "does not exist" in missing.stderr

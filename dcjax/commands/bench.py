@@ -1,5 +1,5 @@
 """`dcjax bench`: rollout throughput, compile time and memory, forward and gradient, against
-baselines of the same closed loop: a compiled numba program (benchmarks/numba_baseline.py, when
+baselines of the same closed loop: a compiled numba program (`dcjax.sim.baseline_numba`, when
 numba is installed), NumPy vectorised over the batch, and a per-rollout Python loop.
 
 rollout-steps/s = rollouts × physics steps / wall seconds, for 10 s rollouts at 1 kHz on the
@@ -21,11 +21,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcjax.commands.config import provenance
-from dcjax.commands.files import atomic_write
+from dcjax.commands.outputs import atomic_write, provenance, pyplot
 from dcjax.errors import DcjaxError
 from dcjax.model.controllers import CONTROLLER_NAMES, controller
-from dcjax.model.trajectory import figure_eight
+from dcjax.model.trajectory import SPEC_PATHS, figure_eight, spec_path
 from dcjax.model.vehicle import crazyflie
 from dcjax.sim import runner
 from dcjax.sim.clock import SimConfig, has_flapping_moment, loop_structure
@@ -42,12 +41,12 @@ def _devices(batch):
     return tuple(devices if batch % len(devices) == 0 else devices[:1])
 
 
-def _inputs(batch, dtype, name="casc_pid", vehicle=None):
-    """`batch` copies of one rollout's leaves (broadcast: stacking thousands of small arrays
-    one by one costs seconds of Python per call)."""
+def bench_inputs(batch, dtype, name="casc_pid", vehicle=None):
+    """`batch` copies of one rollout's (vehicle, controller, figure-∞) as device arrays
+    (broadcast: stacking thousands of small arrays one by one costs seconds of Python)."""
     veh = jax.tree.map(lambda x: jnp.asarray(x, dtype), vehicle or crazyflie())
     one = (veh, controller(name, veh, dtype=dtype), figure_eight(dtype=dtype))
-    return jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), one)
+    return jax.tree.map(jnp.asarray, runner.broadcast_rows(one, batch))
 
 
 def _time(fn, args, repeats, warmup=True):
@@ -83,7 +82,7 @@ def bench_forward(batch, dtype, config, repeats, warmup, progress=print, vehicle
     devices = _devices(batch)
     n_dev = len(devices)
     fn, sharding = runner.rollout_program(config, False, devices)
-    args = jax.device_put(_inputs(batch, dtype, vehicle=vehicle), sharding)
+    args = jax.device_put(bench_inputs(batch, dtype, vehicle=vehicle), sharding)
     t0 = time.perf_counter()
     compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
@@ -91,7 +90,7 @@ def bench_forward(batch, dtype, config, repeats, warmup, progress=print, vehicle
     steps = loop_structure(vehicle or crazyflie(), config).n_steps
     out = []
     for k, name in enumerate(CONTROLLER_NAMES):
-        args = jax.device_put(_inputs(batch, dtype, name, vehicle), sharding)
+        args = jax.device_put(bench_inputs(batch, dtype, name, vehicle), sharding)
         times = _time(compiled, args, repeats, warmup=warmup and k == 0)
         out.append(_record(name, batch, config.dtype, "forward", steps, times, compile_s, peak,
                            n_dev))
@@ -126,7 +125,7 @@ def bench_gradient(batch, mode, config, repeats, progress=print, vehicle=None):
             return jax.vmap(lambda e: jax.jvp(lambda q: loss(q, v, c, t), (p,), (e,))[1])(basis)
     else:
         grad = jax.grad(loss)
-    vehicles, ctrls, trajs = _inputs(batch, cfg.jnp_dtype, "comb_dc", vehicle)
+    vehicles, ctrls, trajs = bench_inputs(batch, cfg.jnp_dtype, "comb_dc", vehicle)
     ctrl = jax.tree.map(lambda x: x[0], ctrls)
     params = jnp.ones(4, cfg.jnp_dtype)
     devices = _devices(batch)                     # rollouts sharded, parameters replicated
@@ -162,20 +161,14 @@ def _baseline_record(implementation, controller_name, batch, dtype, rate, **extr
 
 
 def load_numba_baseline():
-    """`benchmarks/numba_baseline.py` of this checkout, or (None, why) when it cannot run (numba
-    absent, or dcjax installed without its repository)."""
+    """`dcjax.sim.baseline_numba`, or (None, why) when numba is not installed."""
     import importlib.util
-    from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "numba_baseline.py"
     if importlib.util.find_spec("numba") is None:
         return None, "numba is not installed (pip install -e '.[bench]')"
-    if not path.exists():
-        return None, f"{path} not found (the baseline ships with the repository, not the wheel)"
-    spec = importlib.util.spec_from_file_location("dcjax_numba_baseline", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module, None
+    from dcjax.sim import baseline_numba
+
+    return baseline_numba, None
 
 
 def bench_numba(config, controllers, batch, dtypes, repeats, progress=print, vehicle=None):
@@ -191,14 +184,14 @@ def bench_numba(config, controllers, batch, dtypes, repeats, progress=print, veh
     for dtype in dtypes:
         cfg = dataclasses.replace(config, dtype=dtype)
         # numba compiles at the first call: time one short rollout
-        one = jax.tree.map(np.asarray, _inputs(1, jnp.dtype(dtype), "comb_dc", vehicle))
+        one = jax.tree.map(np.asarray, bench_inputs(1, jnp.dtype(dtype), "comb_dc", vehicle))
         short = module.pack(*one, dataclasses.replace(cfg, duration=loop_structure(
             vehicle or crazyflie(), cfg).dt_position))
         t0 = time.perf_counter()
         module.run(short, dtype)
         compile_s = time.perf_counter() - t0
         for name in controllers:
-            args = jax.tree.map(np.asarray, _inputs(batch, jnp.dtype(dtype), name, vehicle))
+            args = jax.tree.map(np.asarray, bench_inputs(batch, jnp.dtype(dtype), name, vehicle))
             rate = module.rate(module.pack(*args, cfg), dtype, repeats)
             out.append(_baseline_record("numba", name, batch, dtype, rate,
                                         horizon_s=cfg.duration, compile_s=compile_s,
@@ -220,7 +213,7 @@ def bench_baselines(config, progress=print, vehicle=None):
     out = []
     for label, fn, batch in (("numpy", run_numpy_batch, 256),
                              ("python_loop", run_python_loop, 2)):
-        args = _inputs(batch, jnp.float64, vehicle=vehicle)
+        args = bench_inputs(batch, jnp.float64, vehicle=vehicle)
         state = initial_state(*args, cfg)
         t0 = time.perf_counter()
         fn(*args, cfg, state=state)
@@ -240,13 +233,12 @@ def bench_step_sizes(batch, progress=print, vehicle=None, repeats=2):
     seconds per second for Comb. DC at `batch`, beside rollout-steps/s; and how far each step
     size moves the RMSE of the standard experiments (5 controllers × both presets × both paths,
     10 s) from 1 ms RK4, in µm (max over the 20)."""
-    from dcjax.commands.reproduce import TRAJECTORIES, TRAJECTORY_NAMES
     from dcjax.model.vehicle import PRESETS
 
     standard = []
     for vname in ("intel_aero", "crazyflie"):
         veh = PRESETS[vname]()
-        items = [(veh, controller(c, veh), TRAJECTORIES[p]()) for p in TRAJECTORY_NAMES
+        items = [(veh, controller(c, veh), spec_path(p)) for p in SPEC_PATHS
                  for c in CONTROLLER_NAMES]
         standard.append([stack(list(col)) for col in zip(*items)])
     rmse = {}
@@ -256,7 +248,7 @@ def bench_step_sizes(batch, progress=print, vehicle=None, repeats=2):
         rmse[dt] = np.concatenate([runner.run_batch(*args, cfg).rmse for args in standard])
         devices = _devices(batch)
         fn, sharding = runner.rollout_program(cfg, False, devices)
-        args = jax.device_put(_inputs(batch, jnp.float32, "comb_dc", vehicle), sharding)
+        args = jax.device_put(bench_inputs(batch, jnp.float32, "comb_dc", vehicle), sharding)
         compiled = fn.lower(*args).compile()
         times = _time(compiled, args, repeats)
         wall = statistics.median(times)
@@ -275,10 +267,7 @@ def bench_step_sizes(batch, progress=print, vehicle=None, repeats=2):
 
 
 def plot_rates(records, out_file):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for dtype, ls in (("float32", "-"), ("float64", "--")):

@@ -1,38 +1,16 @@
 """The `dcjax` command line: reproduce, sweep, tune, margin, identify, vehicle, bench.
 
-This module (with the test configuration) is the only place that changes global JAX config: it
-creates one CPU device per core (so sharded sweeps use every core) and turns on JAX's persistent
-compilation cache, both before JAX is first used.
+This module (with the test configuration) is the only place that changes global JAX config:
+`dcjax.sim.runner.configure_jax` creates one CPU device per core (so sharded sweeps use every
+core) and turns on JAX's persistent compilation cache, both before JAX is first used. The
+commands are imported only when run, so `dcjax --help` answers at once.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import sys
-
-
-def _configure_jax(devices: int | None, cache: bool) -> None:
-    import jax
-
-    n = devices or os.cpu_count() or 1
-    try:
-        jax.config.update("jax_num_cpu_devices", n)
-    except Exception:  # noqa: BLE001 - older JAX: fall back to the XLA flag
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                                   + f" --xla_force_host_platform_device_count={n}")
-    coordinator = os.environ.get("DCJAX_COORDINATOR")
-    if coordinator:
-        # Multi-process sweeps: must come before anything touches the XLA backend.
-        jax.distributed.initialize(coordinator_address=coordinator,
-                                   num_processes=int(os.environ["DCJAX_NUM_PROCESSES"]),
-                                   process_id=int(os.environ["DCJAX_PROCESS_ID"]))
-    if cache:
-        cache_dir = os.environ.get("DCJAX_CACHE_DIR",
-                                   os.path.join(os.path.expanduser("~"), ".cache", "dcjax", "xla"))
-        jax.config.update("jax_compilation_cache_dir", cache_dir)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 def _vehicle_args(entries) -> dict:
@@ -250,7 +228,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.devices is not None and args.devices < 1:
         parser.error(f"--devices must be >= 1, got {args.devices}")
-    _configure_jax(args.devices, cache=not args.no_cache)
+    from dcjax.sim.runner import configure_jax
+
+    configure_jax(args.devices, cache=not args.no_cache)
     from dcjax.errors import DcjaxError
 
     def _terminate(signum, _frame):

@@ -22,11 +22,7 @@ a range written [low, high], and tune's `families = [...]` (now `trajectories = 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import os
-import platform
-import subprocess
 
 import jax.numpy as jnp
 import numpy as np
@@ -264,42 +260,3 @@ def parse_sim_config(raw: dict, **defaults) -> SimConfig:
             kw[key] = (check_number(key, value) if key in ("duration", "dt", "divergence_bound")
                        else value)
     return SimConfig(**kw)
-
-
-# ---- provenance -----------------------------------------------------------------------------------
-
-def config_hash(raw) -> str:
-    """sha256 of a config, as canonical JSON (key order does not matter)."""
-    text = json.dumps(raw, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()
-
-
-def _git_commit() -> str | None:
-    here = os.path.dirname(os.path.abspath(__file__))
-    try:
-        out = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True,
-                             text=True, timeout=5)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    if out.returncode != 0:
-        return None
-    dirty = subprocess.run(["git", "-C", here, "status", "--porcelain", "--untracked-files=no"],
-                           capture_output=True, text=True, timeout=5).stdout.strip()
-    return out.stdout.strip() + ("-dirty" if dirty else "")
-
-
-def provenance(raw_config=None, command: str | None = None) -> dict:
-    """The block every JSON output carries: versions, devices, platform, config hash, commit."""
-    import jax
-    import jaxlib
-
-    from dcjax import __version__
-
-    return {"command": command, "dcjax": __version__, "jax": jax.__version__,
-            "jaxlib": jaxlib.__version__, "python": platform.python_version(),
-            "platform": platform.platform(), "processor": platform.processor(),
-            "cpu_count": os.cpu_count(),
-            "devices": [f"{d.platform}:{d.device_kind}" for d in jax.local_devices()],
-            "process_count": jax.process_count(),
-            "config_sha256": config_hash(raw_config) if raw_config is not None else None,
-            "git_commit": _git_commit()}

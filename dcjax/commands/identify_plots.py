@@ -2,18 +2,16 @@
 
 from __future__ import annotations
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from dcjax.sysid.shooting import CHANNELS  # noqa: E402
+from dcjax.commands.outputs import pyplot
+from dcjax.sysid.shooting import CHANNELS
 
 
 def plot_fit(data, gyro, acc, label: str, set_name: str, out_file: str, seconds: float = 4.0):
     """Measured against predicted body rates and specific force over the first `seconds` of
     windows: each window is drawn from its (measured) start, so the jumps are re-initialisations."""
+    plt = pyplot()
     fig, axes = plt.subplots(4, 1, figsize=(10, 8), sharex=True)
     t_start = np.asarray(data.start) * 1e-3
     t0 = t_start[0]
@@ -39,6 +37,7 @@ def plot_fit(data, gyro, acc, label: str, set_name: str, out_file: str, seconds:
 
 def plot_surface(spec, delays, taus, surface, joint: dict, out_file: str):
     """The training loss over (mixer_delay × motor time constant), the joint estimate marked."""
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 5))
     mesh = ax.pcolormesh(taus * 1e3, delays * 1e3, surface, shading="nearest", cmap="viridis")
     fig.colorbar(mesh, ax=ax, label="loss (mean NRMSE² over gyro x, y, z, acc z)")
@@ -57,6 +56,7 @@ def plot_surface(spec, delays, taus, surface, joint: dict, out_file: str):
 
 def plot_per_log(result: dict, out_file: str):
     """Each log's estimates (fitted alone), train and test, against the joint estimate."""
+    plt = pyplot()
     keys = [k for k in result["estimates"] if k not in ("motor_gain", "inertia")]
     fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 0.35 * len(result["per_log"]) + 2),
                              sharey=True, squeeze=False)

@@ -33,9 +33,15 @@ from dcjax.commands.config import (
     parse_range,
     parse_sim_config,
     parse_vehicles,
-    provenance,
 )
-from dcjax.commands.files import atomic_write, config_name, read_toml
+from dcjax.commands.outputs import (
+    Progress,
+    atomic_write,
+    config_name,
+    provenance,
+    pyplot,
+    read_toml,
+)
 from dcjax.errors import DcjaxError, check_choice, check_keys, check_number
 from dcjax.model.controllers import CONTROLLER_LABELS, controller, known_compensation
 from dcjax.model.trajectory import make_trajectory
@@ -166,14 +172,12 @@ def _flown(spec: MarginSpec, vehicle: Vehicle, rows, values):
     n = len(rows)
     values = np.asarray(values, np.float64)
     kinds = np.array([r.kind for r in rows])
-    plants = jax.tree.map(lambda x: np.broadcast_to(np.asarray(x, np.float64),
-                                                    (n,) + np.shape(x)), vehicle)
-    scale = np.where(kinds == "delay_scale", values, 1.0)
-    plants = dataclasses.replace(
+    plants = runner.broadcast_rows(jax.tree.map(lambda x: np.asarray(x, np.float64), vehicle), n)
+    plants = scale_delays(dataclasses.replace(
         plants,
-        position_delay=np.where(kinds == "position_delay", values, plants.position_delay) * scale,
-        mixer_delay=np.where(kinds == "mixer_delay", values, plants.mixer_delay) * scale,
-        motor_gain=plants.motor_gain / scale)
+        position_delay=np.where(kinds == "position_delay", values, plants.position_delay),
+        mixer_delay=np.where(kinds == "mixer_delay", values, plants.mixer_delay)),
+        np.where(kinds == "delay_scale", values, 1.0))
     plants = jax.tree.map(lambda x: np.asarray(x, dtype), plants)
     nominal = stack([controller(c, vehicle, dtype=dtype) for c in spec.controllers])
     ctrl_idx = np.array([spec.controllers.index(r.controller) for r in rows])
@@ -190,7 +194,7 @@ def _within(spec, metrics):
     return ~np.asarray(metrics.diverged) & (np.asarray(metrics.rmse) <= spec.budget_m)
 
 
-def search_vehicle(spec: MarginSpec, vehicle: Vehicle, progress=None, devices=None) -> list:
+def search_vehicle(spec: MarginSpec, vehicle: Vehicle, on_done=None, devices=None) -> list:
     """All margins of one vehicle: coarse scan, batched bisection, confirming pass. Returns
     records; the RMSE reported at the margin and at the crossing are those of the rollouts
     the search flew there."""
@@ -202,7 +206,7 @@ def search_vehicle(spec: MarginSpec, vehicle: Vehicle, progress=None, devices=No
     def fly(rows_, values):
         args = _flown(spec, vehicle, rows_, values)
         return runner.run_batch(*args, config, devices=devices, chunk_size=n, pad_to=n,
-                                progress=progress)
+                                on_done=on_done)
 
     def value(row, i):
         low, step, _ = spec.lattices[row.kind]
@@ -291,18 +295,12 @@ def run_margin(spec: MarginSpec, out_dir: str, progress: bool = True) -> dict:
     """Search every vehicle, write margin.json, margin.md and margin.png."""
     os.makedirs(out_dir, exist_ok=True)
     t0 = time.perf_counter()
-    records, bar = [], None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(desc=f"margin {spec.name}", unit="rollout")
-    # `is not None`: a bar of unknown total refuses bool()
-    tick = bar.update if bar is not None else None
+    records = []
+    bar = Progress(progress).bar(f"margin {spec.name}")
     for label, vehicle in spec.vehicle_of.items():
-        for rec in search_vehicle(spec, vehicle, progress=tick):
+        for rec in search_vehicle(spec, vehicle, on_done=bar.update):
             records.append({**rec, "vehicle": label})
-    if bar is not None:
-        bar.close()
+    bar.close()
     result = {"name": spec.name, "provenance": provenance(spec.raw, "margin"),
               "budget_cm": spec.budget_m * 100, "compensators": spec.compensators,
               "duration_s": spec.config.duration, "delay_read": spec.config.delay_read,
@@ -349,10 +347,7 @@ def margin_table(result: dict) -> str:
 
 def plot_margins(result: dict, out_file: str) -> None:
     """Bars per controller for each margin kind, one panel per kind, nominal values marked."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     recs = result["records"]
     kinds = [k for k in KINDS if any(r["margin"] == k for r in recs)]

@@ -12,10 +12,9 @@ import time
 import jax
 import numpy as np
 
-from dcjax.commands.config import provenance
-from dcjax.commands.files import atomic_write
+from dcjax.commands.outputs import atomic_write, provenance, pyplot
 from dcjax.model.controllers import CONTROLLER_LABELS, CONTROLLER_NAMES, controller
-from dcjax.model.trajectory import circle, figure_eight
+from dcjax.model.trajectory import SPEC_PATHS, spec_path
 from dcjax.model.vehicle import PRESETS, max_rotor_thrust, scale_delays
 from dcjax.sim import runner
 from dcjax.sim.clock import SimConfig, capacities_for
@@ -23,8 +22,7 @@ from dcjax.sim.closed_loop import stack
 
 VEHICLE_NAMES = ("intel_aero", "crazyflie")
 VEHICLE_LABELS = {"intel_aero": "Intel Aero", "crazyflie": "Crazyflie 2.0"}
-TRAJECTORY_NAMES = ("circle", "figure8")
-TRAJECTORIES = {"circle": circle, "figure8": figure_eight}
+TRAJECTORY_NAMES = tuple(SPEC_PATHS)
 DC_METHODS = ("pos_dc", "mixer_dc", "comb_dc")
 DEFAULT_DELAY_SCALES = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
 
@@ -54,7 +52,7 @@ def run_nominal(config: SimConfig, progress=print, vehicles=None):
         vcfg = capacities_for(veh, config, float(veh.position_delay), float(veh.mixer_delay))
         metrics, trace = runner.run_batch(
             stack([veh] * len(pairs)), stack([controller(c, veh) for _, c in pairs]),
-            stack([TRAJECTORIES[p]() for p, _ in pairs]), vcfg, trace=True)
+            stack([spec_path(p) for p, _ in pairs]), vcfg, trace=True)
         sat = _saturated_fraction(trace.u, float(max_rotor_thrust(veh)))
         progress(f"  {vname}: {len(pairs)} rollouts in {time.perf_counter() - t0:.1f} s "
                  "(including compilation)")
@@ -81,7 +79,7 @@ def run_delay_scales(config: SimConfig, scales=DEFAULT_DELAY_SCALES, progress=pr
         t0 = time.perf_counter()
         m = runner.run_batch(stack(plants), stack([controller(c, v) for v, (_, _, c) in
                                                    zip(plants, combos)]),
-                             stack([TRAJECTORIES[p]() for _, p, _ in combos]), vcfg)
+                             stack([spec_path(p) for _, p, _ in combos]), vcfg)
         progress(f"  {vname}: {len(combos)} delay-scaled rollouts in "
                  f"{time.perf_counter() - t0:.1f} s")
         for k, (s, p, c) in enumerate(combos):
@@ -294,10 +292,7 @@ def write_table(records, claims, path, scaled=None):
 
 def plot_paths(traces, path_name, out_file):
     """Fig. 5.3/5.4 analogue: reference vs flown paths and error over time, per vehicle."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     axes_idx = (0, 1) if path_name == "circle" else (0, 2)
     labels = ("x [m]", "y [m]") if path_name == "circle" else ("x [m]", "z [m]")

@@ -31,14 +31,13 @@ from dcjax.commands.config import (
     parse_range,
     parse_sim_config,
     parse_vehicles,
-    provenance,
 )
-from dcjax.commands.files import atomic_write, config_name, read_toml
+from dcjax.commands.outputs import Progress, atomic_write, config_name, provenance, read_toml
 from dcjax.commands.vehicle_file import vehicle_toml
 from dcjax.errors import DcjaxError, check_choice, check_keys
 from dcjax.model.controllers import controller, known_compensation
 from dcjax.model.trajectory import Trajectory, peak_thrust_to_weight
-from dcjax.model.vehicle import Vehicle
+from dcjax.model.vehicle import Vehicle, scale_delays
 from dcjax.sim import runner
 from dcjax.sim.api import batch_summary
 from dcjax.sim.clock import SimConfig, capacities_for, loop_structure
@@ -159,9 +158,11 @@ def _sim_config(vehicle_of, points, config: SimConfig) -> SimConfig:
     for the whole sweep, so it never recompiles between chunks)."""
     scale = float(np.max(points.get("delay_scale", [1.0])))
     for veh in vehicle_of.values():
-        d_f = float(np.max(points.get("position_delay", [float(veh.position_delay)]))) * scale
-        d_eta = float(np.max(points.get("mixer_delay", [float(veh.mixer_delay)]))) * scale
-        config = capacities_for(veh, config, d_f, d_eta)
+        longest = scale_delays(dataclasses.replace(veh, **{
+            k: float(np.max(points.get(k, [float(getattr(veh, k))])))
+            for k in ("position_delay", "mixer_delay")}), scale)
+        config = capacities_for(veh, config, float(longest.position_delay),
+                                float(longest.mixer_delay))
     return config
 
 
@@ -209,14 +210,11 @@ def build_batch(spec: SweepSpec, vname: str, rows: np.ndarray):
     pts = {a: v[point_idx] for a, v in spec.points.items()}
     n = len(rows)
     base = jax.tree.map(lambda x: np.asarray(x, dtype), spec.vehicle_of[vname])
-    scale = pts.get("delay_scale", np.ones(n))
-    plant = {
-        "position_delay": pts.get("position_delay", np.full(n, float(base.position_delay))) * scale,
-        "mixer_delay": pts.get("mixer_delay", np.full(n, float(base.mixer_delay))) * scale,
-        "motor_gain": pts.get("motor_gain", np.full(n, float(base.motor_gain))) / scale,
-    }
-    vehicles = jax.tree.map(lambda x: np.broadcast_to(np.asarray(x), (n,) + np.shape(x)), base)
-    vehicles = dataclasses.replace(vehicles, **plant)
+    swept = {k: pts.get(k, np.full(n, float(getattr(base, k))))
+             for k in ("position_delay", "mixer_delay", "motor_gain")}
+    vehicles = scale_delays(dataclasses.replace(runner.broadcast_rows(base, n), **swept),
+                            pts.get("delay_scale", np.ones(n)))
+    plant = {k: getattr(vehicles, k) for k in swept}
     plant["mass"] = vehicles.mass           # not swept, but a vehicle file's rows must say it
 
     nominal = [controller(c, base, dtype=dtype) for c in spec.controllers]
@@ -345,8 +343,8 @@ def run_sweep(spec: SweepSpec, out_dir: str, resume: bool = False, progress: boo
     todo = [c for c in mine if not os.path.exists(_chunk_path(out_dir, c))]
     counter = _compile_counter()   # counts compilations of the rollout programs only
     compile_before = counter.count
-    bar = _progress_bar(spec.n_rollouts, sum(c.stop - c.start for c in chunks) - sum(
-        c.stop - c.start for c in todo), progress, f"sweep {spec.name}")
+    bar = Progress(progress).bar(f"sweep {spec.name}", total=spec.n_rollouts, initial=sum(
+        c.stop - c.start for c in chunks) - sum(c.stop - c.start for c in todo))
     programs, compile_s, t_start = set(), 0.0, time.perf_counter()
     size = chunks[0].stop - chunks[0].start if chunks else 0
     try:
@@ -485,22 +483,6 @@ def finalize(spec: SweepSpec, out_dir: str, chunks, nproc: int = 1) -> dict:
 
     make_plots(spec, rows, out_dir)
     return meta
-
-
-class _NoBar:
-    def update(self, n):
-        pass
-
-    def close(self):
-        pass
-
-
-def _progress_bar(total, initial, enabled, desc):
-    if not enabled:
-        return _NoBar()
-    from tqdm import tqdm
-
-    return tqdm(total=total, initial=initial, desc=desc, unit="rollout", smoothing=0.1)
 
 
 def run_sweep_file(path: str, out_dir: str | None = None, resume: bool = False,

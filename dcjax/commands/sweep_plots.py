@@ -6,19 +6,11 @@ import os
 
 import numpy as np
 
+from dcjax.commands.outputs import pyplot
 from dcjax.model.controllers import CONTROLLER_LABELS
 
 COLORS = {"casc_pid": "tab:red", "pos_dc": "tab:orange", "diff_flat": "tab:blue",
           "mixer_dc": "tab:purple", "comb_dc": "tab:green"}
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def _panels(spec):
@@ -40,7 +32,7 @@ def _rows_of(rows, vehicle, trajectory, controller):
 def plot_against_axis(spec, rows, axis, out_file):
     """Median RMSE (over the other axes) against one axis, per controller; one panel per
     vehicle × trajectory; diverged rollouts are excluded and counted in the legend."""
-    plt = _plt()
+    plt = pyplot()
     fig, panels = _panel_figure(plt, spec)
     for ax, v, t in panels:
         for c in spec.controllers:
@@ -65,7 +57,7 @@ def plot_against_axis(spec, rows, axis, out_file):
 
 def plot_heatmaps(spec, rows, x_axis, y_axis, out_file):
     """Mean RMSE over an x × y grid; diverged cells are shown grey."""
-    plt = _plt()
+    plt = pyplot()
     panels = [(v, t, c) for v, t in _panels(spec) for c in spec.controllers]
     ncol = len(spec.controllers)
     nrow = len(panels) // ncol
@@ -96,7 +88,7 @@ def plot_heatmaps(spec, rows, x_axis, y_axis, out_file):
 
 def plot_distribution(spec, rows, out_file):
     """Empirical CDF of RMSE per controller (Monte Carlo); diverged counted in the legend."""
-    plt = _plt()
+    plt = pyplot()
     fig, panels = _panel_figure(plt, spec)
     for ax, v, t in panels:
         for c in spec.controllers:

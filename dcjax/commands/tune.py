@@ -36,9 +36,15 @@ from dcjax.commands.config import (
     parse_sim_config,
     parse_trajectory_set,
     parse_vehicle,
-    provenance,
 )
-from dcjax.commands.files import atomic_write, config_name, read_toml
+from dcjax.commands.outputs import (
+    Progress,
+    atomic_write,
+    config_name,
+    provenance,
+    pyplot,
+    read_toml,
+)
 from dcjax.errors import DcjaxError, check_choice, check_keys, check_number
 from dcjax.model.controllers import Controller, controller, known_compensation, lead_times
 from dcjax.model.trajectory import make_trajectory
@@ -348,12 +354,8 @@ def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
             raise DcjaxError(f"{state_path} holds an unfinished tune: pass --resume to continue "
                              "it, or choose another --out")
         first, theta, state, history, best = _load_state(state_path, theta, state)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=spec.optimizer["iterations"], initial=first, desc=f"tune {spec.name}",
-                   unit="it")
+    bar = Progress(progress).bar(f"tune {spec.name}", total=spec.optimizer["iterations"],
+                                 initial=first, unit="it")
     compile_s = None
     for it in range(first, spec.optimizer["iterations"]):
         if stop_after is not None and it - first >= stop_after:
@@ -376,11 +378,9 @@ def tune(spec: TuneSpec, progress: bool = True, state_path: str | None = None,
         theta = np.asarray(optax.apply_updates(theta, updates))
         if state_path:
             _save_state(state_path, it, theta, state, history, best)
-        if bar is not None:
-            bar.set_postfix(rmse_cm=f"{value * 100:.3f}")
-            bar.update(1)
-    if bar is not None:
-        bar.close()
+        bar.set_postfix(rmse_cm=f"{value * 100:.3f}")
+        bar.update(1)
+    bar.close()
     # The training loss at the last iterate and at the start, from the step program's value:
     # the same compiled program as every iteration (a separate loss program would be a second
     # compile of the same rollouts, ~1/4 of a short tune's wall time).
@@ -441,10 +441,7 @@ def known_plant_rmse(spec: TuneSpec, nominal: Controller, initial: dict | None =
 
 
 def plot_convergence(result: dict, out_file: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     hist = result["history"]
     its = [h["iteration"] for h in hist]

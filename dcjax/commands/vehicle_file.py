@@ -17,7 +17,7 @@ import os
 import jax.numpy as jnp
 import numpy as np
 
-from dcjax.commands.files import read_toml
+from dcjax.commands.outputs import read_toml
 from dcjax.errors import DcjaxError, check_keys
 from dcjax.model.vehicle import PRESET_PARAMS, Vehicle, make_vehicle
 from dcjax.sim.clock import SimConfig, loop_structure

@@ -148,6 +148,11 @@ def figure_eight(width=1.0, height=0.35, period=4.2, altitude=1.0, dtype=jnp.flo
     return make_trajectory(**figure_eight_leaves(width, height, period, altitude), dtype=dtype)
 
 
+def spec_path(family: str, dtype=jnp.float32) -> Trajectory:
+    """The docs/model.md §5 path of `family` ("circle" or "figure8"), flown by both vehicles."""
+    return make_trajectory(**family_leaves(family), dtype=dtype)
+
+
 def _sinusoid_derivatives(amplitude, omega, phase, t, orders: int):
     """A ω^k sin(ωt + φ + kπ/2) for k < orders: sin(x + kπ/2) cycles through sin, cos, -sin,
     -cos, so one sin and one cos serve every order (the position loop's main cost)."""

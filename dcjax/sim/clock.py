@@ -1,8 +1,9 @@
 """The clock: static settings, the loop structure, and every seconds ↔ ticks conversion.
 
-Host-side only (plain Python and NumPy on concrete values): the traced loop in
-`dcjax.sim.closed_loop` asks this module how many physics steps make a loop tick and how large its
-ring buffers are, and the boundaries ask it whether a delay fits. There is one tolerance for
+Host-side (plain Python and NumPy on concrete values), but for `delays_in_ticks`: the traced
+loop in `dcjax.sim.closed_loop` asks this module how many physics steps make a loop tick, how
+large its ring buffers are and how many ticks each delay is, and the boundaries ask it whether
+a delay fits. There is one tolerance for
 calling a ratio whole, `dcjax.model.delay.TICK_TOL`, shared with the traced delay split there.
 
 Delay semantics (docs/model.md §3). A packet sent at t arrives at t + Δ.
@@ -153,6 +154,22 @@ def max_delay_ticks(capacity: int, ticks_per_slot: int = 1) -> int:
     """The longest delay, in consumer ticks, that a buffer of `capacity` producer slots holds
     (a read may need the tap one consumer tick older than the delay)."""
     return (capacity - 1) * ticks_per_slot - 1
+
+
+def delays_in_ticks(vehicle, loops: LoopStructure, config: SimConfig):
+    """(Δ_f, Δ_η) in consumer ticks: attitude ticks for Δ_f, physics steps for Δ_η.
+
+    The one seconds → ticks conversion of the delays, and the one function here that the traced
+    loop calls (the delays are traced, so it is written in jnp). Each is clamped so that a traced
+    value never reads past its buffer; the boundary (`check_delays`) refuses such values first,
+    with a clear error.
+    """
+    ticks_f = jnp.clip(vehicle.position_delay / loops.dt_attitude, 0.0,
+                       max_delay_ticks(config.position_delay_capacity,
+                                       loops.attitudes_per_position))
+    ticks_eta = jnp.clip(vehicle.mixer_delay / config.dt, 0.0,
+                         max_delay_ticks(config.mixer_delay_capacity, loops.steps_per_mixer))
+    return ticks_f, ticks_eta
 
 
 def capacity_for_ticks(delay_ticks: float, ticks_per_slot: int) -> int:

@@ -42,7 +42,7 @@ from dcjax.model.vehicle import (
     max_rotor_thrust,
     wrench_from_thrusts,
 )
-from dcjax.sim.clock import SimConfig, loop_structure, max_delay_ticks
+from dcjax.sim.clock import SimConfig, delays_in_ticks, loop_structure
 
 
 @dataclasses.dataclass(frozen=True)
@@ -178,13 +178,7 @@ def setup(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfi
     dt, dt_mix, dt_pos = config.dt, loops.dt_mixer, loops.dt_position
     cap_f, cap_eta = config.position_delay_capacity, config.mixer_delay_capacity
 
-    # Delays in ticks of the consumer (attitude ticks for Δ_f, physics steps for Δ_η), clamped
-    # so a traced value can never read past the buffer (the boundary `check_delays` refuses
-    # such values with a clear error).
-    ticks_f = jnp.clip(vehicle.position_delay / loops.dt_attitude, 0.0,
-                       max_delay_ticks(cap_f, loops.attitudes_per_position))
-    ticks_eta = jnp.clip(vehicle.mixer_delay / dt, 0.0,
-                         max_delay_ticks(cap_eta, loops.steps_per_mixer))
+    ticks_f, ticks_eta = delays_in_ticks(vehicle, loops, config)
     if config.delay_read == "exact":
         # Δ_f: the attitude loop samples, so a packet counts from its first tick after arrival.
         # Δ_η: at step n the command sent n - Δ_η/dt steps ago arrives σ = frac·dt into the

@@ -9,12 +9,41 @@ chunk reuses one executable — and the padding is cut off the results.
 from __future__ import annotations
 
 import functools
+import os
 
 import jax
 import numpy as np
 
 from dcjax.sim.clock import SimConfig, check_delays
 from dcjax.sim.closed_loop import rollout, rollout_trace
+
+
+def configure_jax(devices: int | None = None, cache: bool = True) -> None:
+    """Set up JAX for one process, before it is first used: `devices` CPU devices (default one
+    per core, so sharded batches use every core), multi-process initialisation when
+    DCJAX_COORDINATOR is set, and the persistent compilation cache (`DCJAX_CACHE_DIR`, default
+    ~/.cache/dcjax/xla) when `cache`.
+
+    Process-wide configuration: only entry points (the CLI, scripts in benchmarks/) call it,
+    never a library module at import.
+    """
+    n = devices or os.cpu_count() or 1
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except Exception:  # noqa: BLE001 - older JAX: fall back to the XLA flag
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                                   + f" --xla_force_host_platform_device_count={n}")
+    coordinator = os.environ.get("DCJAX_COORDINATOR")
+    if coordinator:
+        # Multi-process sweeps: must come before anything touches the XLA backend.
+        jax.distributed.initialize(coordinator_address=coordinator,
+                                   num_processes=int(os.environ["DCJAX_NUM_PROCESSES"]),
+                                   process_id=int(os.environ["DCJAX_PROCESS_ID"]))
+    if cache:
+        cache_dir = os.environ.get("DCJAX_CACHE_DIR",
+                                   os.path.join(os.path.expanduser("~"), ".cache", "dcjax", "xla"))
+        jax.config.update("jax_compilation_cache_dir", cache_dir)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 def devices_of(devices=None) -> tuple:
@@ -47,6 +76,12 @@ def pad_rows(tree, size: int):
         return x if extra == 0 else np.concatenate([x, np.repeat(x[-1:], extra, axis=0)])
 
     return jax.tree.map(pad, tree)
+
+
+def broadcast_rows(tree, n: int):
+    """`tree` (one rollout's pytree) repeated as `n` rows along a new batch axis (NumPy views,
+    no copies): the batch every command starts from before it sets its swept leaves."""
+    return jax.tree.map(lambda x: np.broadcast_to(np.asarray(x), (n,) + np.shape(x)), tree)
 
 
 def take_rows(tree, rows):
@@ -131,7 +166,7 @@ def rollout_program(config: SimConfig, trace: bool, devices: tuple):
 
 
 def run_batch(vehicles, ctrls, trajs, config: SimConfig = SimConfig(), *, trace: bool = False,
-              devices=None, chunk_size: int | None = None, pad_to: int = 0, progress=None):
+              devices=None, chunk_size: int | None = None, pad_to: int = 0, on_done=None):
     """Fly a batch of rollouts (every leaf has a leading batch axis) and return NumPy results.
 
     Args:
@@ -142,7 +177,7 @@ def run_batch(vehicles, ctrls, trajs, config: SimConfig = SimConfig(), *, trace:
         chunk_size: rollouts per compiled call (default: the whole batch in one call).
         pad_to: pad every call to at least this many rollouts, so that batches of different
             sizes share one executable (e.g. the chunks of a sweep, the rounds of a bisection).
-        progress: called with the number of rollouts finished after each call.
+        on_done: called with the number of rollouts finished after each call.
 
     Returns:
         `Metrics` of NumPy arrays (n,), or (Metrics, Trace) with trace=True.
@@ -159,6 +194,6 @@ def run_batch(vehicles, ctrls, trajs, config: SimConfig = SimConfig(), *, trace:
         args = pad_rows(take_rows((vehicles, ctrls, trajs), rows), size)
         out = program(*jax.device_put(args, shard))
         parts.append(jax.tree.map(lambda x, m=len(rows): np.asarray(x)[:m], out))
-        if progress is not None:
-            progress(len(rows))
+        if on_done is not None:
+            on_done(len(rows))
     return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
