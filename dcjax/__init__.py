@@ -14,9 +14,19 @@ Quick start::
 
 from dcjax.commands.vehicle_file import load_vehicle, vehicle_toml
 from dcjax.errors import DcjaxError
-from dcjax.model.controllers import (CONTROLLER_LABELS, CONTROLLER_NAMES, Controller, GainSet,
-                                     casc_pid, comb_dc, controller, diff_flat, lead_times,
-                                     mixer_dc, pos_dc)
+from dcjax.model.controllers import (
+                                     CONTROLLER_LABELS,
+                                     CONTROLLER_NAMES,
+                                     Controller,
+                                     GainSet,
+                                     casc_pid,
+                                     comb_dc,
+                                     controller,
+                                     diff_flat,
+                                     lead_times,
+                                     mixer_dc,
+                                     pos_dc,
+)
 from dcjax.model.trajectory import Trajectory, circle, figure_eight, hover, make_trajectory
 from dcjax.model.vehicle import Vehicle, crazyflie, intel_aero, make_vehicle
 from dcjax.sim.api import batch_summary, rollout_batch, simulate, simulate_trace

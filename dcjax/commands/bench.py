@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcjax.commands.outputs import atomic_write, provenance, pyplot
+from dcjax.commands.outputs import Progress, atomic_write, provenance, pyplot
 from dcjax.errors import DcjaxError
 from dcjax.model.controllers import CONTROLLER_NAMES, controller
 from dcjax.model.trajectory import SPEC_PATHS, figure_eight, spec_path
@@ -77,7 +77,7 @@ def _record(ctrl, batch, dtype, mode, steps, times, compile_s, peak, devices):
             "peak_mem_mb": peak, "devices": devices, "repeats": len(times)}
 
 
-def bench_forward(batch, dtype, config, repeats, warmup, progress=print, vehicle=None):
+def bench_forward(batch, dtype, config, repeats, warmup, progress: bool = True, vehicle=None):
     """One compiled program per (batch, dtype); every controller reuses it (same structure)."""
     devices = _devices(batch)
     n_dev = len(devices)
@@ -94,7 +94,7 @@ def bench_forward(batch, dtype, config, repeats, warmup, progress=print, vehicle
         times = _time(compiled, args, repeats, warmup=warmup and k == 0)
         out.append(_record(name, batch, config.dtype, "forward", steps, times, compile_s, peak,
                            n_dev))
-        progress(f"  forward {config.dtype} batch {batch:>5} {name:9s} "
+        Progress(progress).say(f"  forward {config.dtype} batch {batch:>5} {name:9s} "
                  f"{out[-1]['rollout_steps_per_s']:.3g} rollout-steps/s")
     return out
 
@@ -113,7 +113,7 @@ def _comp_loss(config):
     return loss
 
 
-def bench_gradient(batch, mode, config, repeats, progress=print, vehicle=None):
+def bench_gradient(batch, mode, config, repeats, progress: bool = True, vehicle=None):
     """d(mean RMSE)/d(Λ_f, Δ_f, Λ_η, Δ_η scales) for Comb. DC, forward or reverse mode."""
     import dataclasses
 
@@ -139,7 +139,7 @@ def bench_gradient(batch, mode, config, repeats, progress=print, vehicle=None):
     times = _time(compiled, args, repeats)
     rec = _record("comb_dc", batch, cfg.dtype, mode, steps, times, compile_s,
                   _peak_mb(compiled), n_dev)
-    progress(f"  {mode} {cfg.dtype} batch {batch:>5} comb_dc "
+    Progress(progress).say(f"  {mode} {cfg.dtype} batch {batch:>5} comb_dc "
              f"{rec['rollout_steps_per_s']:.3g} rollout-steps/s, peak {rec['peak_mem_mb']:.0f} MB")
     return rec
 
@@ -171,12 +171,13 @@ def load_numba_baseline():
     return baseline_numba, None
 
 
-def bench_numba(config, controllers, batch, dtypes, repeats, progress=print, vehicle=None):
+def bench_numba(config, controllers, batch, dtypes, repeats, progress: bool = True,
+                vehicle=None):
     """The compiled numba program of the same closed loop, at dcjax's own batch and horizon
     (compilation excluded, as for dcjax). Returns (records, skipped reason or None)."""
     module, why = load_numba_baseline()
     if module is None:
-        progress(f"  baseline numba skipped: {why}")
+        Progress(progress).say(f"  baseline numba skipped: {why}")
         return [], why
     import dataclasses
 
@@ -196,12 +197,12 @@ def bench_numba(config, controllers, batch, dtypes, repeats, progress=print, veh
             out.append(_baseline_record("numba", name, batch, dtype, rate,
                                         horizon_s=cfg.duration, compile_s=compile_s,
                                         repeats=repeats))
-            progress(f"  baseline numba       {dtype} batch {batch:>5} {name:9s} "
+            Progress(progress).say(f"  baseline numba       {dtype} batch {batch:>5} {name:9s} "
                      f"{rate:.3g} rollout-steps/s")
     return out, None
 
 
-def bench_baselines(config, progress=print, vehicle=None):
+def bench_baselines(config, progress: bool = True, vehicle=None):
     """NumPy (vectorised over the batch) and a per-rollout Python loop, Casc. PID, float64,
     over 1 s (they are 10³–10⁴ times slower, so the rate is steady well before that)."""
     import dataclasses
@@ -220,7 +221,7 @@ def bench_baselines(config, progress=print, vehicle=None):
         wall = time.perf_counter() - t0
         out.append(_baseline_record(label, "casc_pid", batch, "float64", batch * steps / wall,
                                     horizon_s=cfg.duration))
-        progress(f"  baseline {label:11s}  float64 batch {batch:>5} casc_pid  "
+        Progress(progress).say(f"  baseline {label:11s}  float64 batch {batch:>5} casc_pid  "
                  f"{out[-1]['rollout_steps_per_s']:.3g} rollout-steps/s")
     return out
 
@@ -228,7 +229,7 @@ def bench_baselines(config, progress=print, vehicle=None):
 STEP_SIZES = (1e-3, 2e-3)
 
 
-def bench_step_sizes(batch, progress=print, vehicle=None, repeats=2):
+def bench_step_sizes(batch, progress: bool = True, vehicle=None, repeats=2):
     """Rates users read, per physics step size (RK4): 10-s flights per second and simulated
     seconds per second for Comb. DC at `batch`, beside rollout-steps/s; and how far each step
     size moves the RMSE of the standard experiments (5 controllers × both presets × both paths,
@@ -260,9 +261,10 @@ def bench_step_sizes(batch, progress=print, vehicle=None, repeats=2):
                     "simulated_s_per_s": batch * DURATION / wall,
                     "max_rmse_change_um_vs_1ms": float(np.max(diff) * 1e6),
                     "repeats": len(times)})
-        progress(f"  rk4 dt {dt * 1e3:g} ms: {out[-1]['flights_10s_per_s']:.0f} flights/s, "
-                 f"{out[-1]['simulated_s_per_s']:.3g} simulated s/s, max RMSE change "
-                 f"{out[-1]['max_rmse_change_um_vs_1ms']:.2f} µm")
+        Progress(progress).say(f"  rk4 dt {dt * 1e3:g} ms: "
+                               f"{out[-1]['flights_10s_per_s']:.0f} flights/s, "
+                               f"{out[-1]['simulated_s_per_s']:.3g} simulated s/s, max RMSE "
+                               f"change {out[-1]['max_rmse_change_um_vs_1ms']:.2f} µm")
     return out
 
 
@@ -314,11 +316,11 @@ def gradient_over_forward(records) -> dict:
     return out
 
 
-def run_bench(quick: bool = False, out_file: str = "results/bench.json", progress=print,
+def run_bench(quick: bool = False, out_file: str = "results/bench.json", progress: bool = True,
               vehicle=None, vehicle_label: str = "crazyflie") -> dict:
-    """The whole suite (quick: forward float32 at batch 4096 for every controller, compile time
-    and the baselines, in about a minute on 2 cores), flown by `vehicle` (default the
-    Crazyflie preset)."""
+    """The whole suite (quick: forward float32 at batch 4096 for every controller, a warmed call
+    timed twice, compile time and the baselines, in about a minute on 2 cores), flown by
+    `vehicle` (default the Crazyflie preset)."""
     if vehicle is not None and has_flapping_moment(vehicle):
         raise DcjaxError(f"dcjax bench times the chapter's plant, against baselines that do not "
                          f"model a flapping moment; {vehicle_label} has flapping_moment = "
@@ -334,8 +336,8 @@ def run_bench(quick: bool = False, out_file: str = "results/bench.json", progres
     for label, dt in dtypes:
         cfg = SimConfig(duration=DURATION, dtype=label)
         for b in batches:
-            repeats = 1 if quick else (3 if b <= 1024 else 2)
-            records += bench_forward(b, dt, cfg, repeats, warmup=not quick, progress=progress,
+            repeats = 2 if quick or b > 1024 else 3
+            records += bench_forward(b, dt, cfg, repeats, warmup=True, progress=progress,
                                      vehicle=vehicle)
     if not quick:
         for mode, batch in (("grad_fwd", 256), ("grad_fwd", 4096), ("grad_rev", 256),
@@ -344,12 +346,13 @@ def run_bench(quick: bool = False, out_file: str = "results/bench.json", progres
                                           vehicle=vehicle))
     ratios = gradient_over_forward(records)
     for key, ratio in ratios.items():
-        progress(f"  {key}: 1/{1 / ratio:.1f} of the forward rate")
+        Progress(progress).say(f"  {key}: 1/{1 / ratio:.1f} of the forward rate")
     if quick:   # the batch-4096 program already flies all five (they differ only in leaves)
         compile_all = next(r["compile_s"] for r in records if r["mode"] == "forward")
     else:
         compile_all = bench_compile_all(config, vehicle)
-    progress(f"  compile, all five controllers in one forward program: {compile_all:.2f} s")
+    Progress(progress).say("  compile, all five controllers in one forward program: "
+                           f"{compile_all:.2f} s")
     step_sizes = [] if quick else bench_step_sizes(4096, progress, vehicle)
     numba_dtypes = [label for label, _ in dtypes]
     numba_controllers = ("comb_dc",) if quick else CONTROLLER_NAMES
@@ -371,5 +374,5 @@ def run_bench(quick: bool = False, out_file: str = "results/bench.json", progres
     os.makedirs(os.path.dirname(out_file) or ".", exist_ok=True)
     atomic_write(out_file, json.dumps(result, indent=1))
     plot_rates(records, os.path.splitext(out_file)[0] + ".png")
-    progress(f"wrote {out_file} in {result['wall_s']:.0f} s")
+    Progress(progress).say(f"wrote {out_file} in {result['wall_s']:.0f} s")
     return result

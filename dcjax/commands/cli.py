@@ -13,6 +13,12 @@ import signal
 import sys
 
 
+def _version() -> str:
+    from dcjax import __version__
+
+    return __version__
+
+
 def _vehicle_args(entries) -> dict:
     """--vehicle NAME|FILE (repeatable) → {label: Vehicle}, read like a config's vehicles."""
     from dcjax.commands.config import parse_vehicles
@@ -38,7 +44,8 @@ def _cmd_reproduce(args) -> int:
 
     scales = _number_list("--delay-scales", args.delay_scales)
     _, _, table = reproduce(args.out, SimConfig(duration=args.duration, delay_read=args.delay_read),
-                            scales, vehicles=_vehicle_args(args.vehicle))
+                            scales, vehicles=_vehicle_args(args.vehicle),
+                            max_memory_gb=args.max_memory_gb)
     print()
     print(table)
     return 0
@@ -54,9 +61,10 @@ def _enable_x64_if_asked(dtype: str) -> None:
 def _cmd_sweep(args) -> int:
     from dcjax.commands.sweep import load_sweep, run_sweep_file
 
-    _enable_x64_if_asked(load_sweep(args.config).config.dtype)
+    _enable_x64_if_asked(load_sweep(args.config, args.max_memory_gb).config.dtype)
     run_sweep_file(args.config, out_dir=args.out, resume=args.resume,
-                   progress=not args.no_progress, chunk_size=args.chunk_size)
+                   progress=not args.no_progress, chunk_size=args.chunk_size,
+                   max_memory_gb=args.max_memory_gb)
     return 0
 
 
@@ -65,7 +73,7 @@ def _cmd_tune(args) -> int:
 
     _enable_x64_if_asked(load_tune(args.config).config.dtype)
     run_tune_file(args.config, out_dir=args.out, progress=not args.no_progress,
-                  resume=args.resume)
+                  resume=args.resume, max_memory_gb=args.max_memory_gb)
     return 0
 
 
@@ -98,7 +106,8 @@ def _cmd_margin(args) -> int:
     for key in ("budget_cm", "compensators", "duration", "delay_read"):
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
-    run_margin_file(args.config, overrides, out_dir=args.out, progress=not args.no_progress)
+    run_margin_file(args.config, overrides, out_dir=args.out, progress=not args.no_progress,
+                    max_memory_gb=args.max_memory_gb)
     return 0
 
 
@@ -122,8 +131,11 @@ def _cmd_vehicle(args) -> int:
         sys.stdout.write(vehicle_toml(vehicle))
         return 0
     from dcjax.commands.vehicle_file import load_vehicle
+    from dcjax.model.vehicle import atypical_values
 
     vehicle = load_vehicle(args.vehicle)
+    for warning in atypical_values(vehicle):
+        print(f"dcjax: warning: {args.vehicle}: {warning}", file=sys.stderr)
     print(f"{args.vehicle}: ok ({vehicle.name}: mass {float(vehicle.mass):g} kg, "
           f"λ_η {float(vehicle.motor_gain):g} 1/s, Δ_η {float(vehicle.mixer_delay) * 1e3:g} ms, "
           f"Δ_f {float(vehicle.position_delay) * 1e3:g} ms, loops {vehicle.position_hz:g}/"
@@ -140,6 +152,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="CPU devices to create (default: one per core)")
     parser.add_argument("--no-cache", action="store_true",
                         help="disable JAX's persistent compilation cache")
+    parser.add_argument("--max-memory-gb", type=float, default=8.0, metavar="GB",
+                        help="refuse a request whose estimated memory exceeds this "
+                             "(default 8; docs/errors.md)")
+    parser.add_argument("--version", action="version", version=f"dcjax {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("reproduce", help="run the chapter's experiment and check its claims")
@@ -155,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_reproduce)
 
     p = sub.add_parser("sweep", help="run a parameter sweep from a TOML config")
-    p.add_argument("config", help="sweep config (TOML); see README 'Sweep configs'")
+    p.add_argument("config", help="sweep config (TOML); see docs/sweep.md")
     p.add_argument("--out", default=None, help="output folder (default: results/<config name>)")
     p.add_argument("--resume", action="store_true", help="finish an interrupted sweep")
     p.add_argument("--chunk-size", type=int, default=None, help="rollouts per compiled call")
@@ -163,7 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_sweep)
 
     p = sub.add_parser("tune", help="tune the delay compensation by gradient descent")
-    p.add_argument("config", help="tune config (TOML); see README 'Tune configs'")
+    p.add_argument("config", help="tune config (TOML); see docs/tune.md")
     p.add_argument("--out", default=None, help="output folder (default: results/<config name>)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted tune")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -203,7 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "and rotational dynamics to logged motor commands, gyro and "
                                    "accelerometer (multiple shooting; docs/model.md §8). Writes "
                                    "identify.json, plant.toml and three plots.")
-    p.add_argument("config", help="identify config (TOML); see README 'Your vehicle'")
+    p.add_argument("config", help="identify config (TOML); see docs/identify.md")
     p.add_argument("--out", default=None, help="output folder (default: results/<config name>)")
     p.add_argument("--evaluate", default=None, metavar="PLANT.toml",
                    help="score this vehicle file on the config's logs instead of fitting")

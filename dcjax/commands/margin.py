@@ -42,6 +42,7 @@ from dcjax.commands.outputs import (
     pyplot,
     read_toml,
 )
+from dcjax.commands.sizing import DEFAULT_MAX_MEMORY_GB, Size, check_size, forward_size
 from dcjax.errors import DcjaxError, check_choice, check_keys, check_number
 from dcjax.model.controllers import CONTROLLER_LABELS, controller, known_compensation
 from dcjax.model.trajectory import make_trajectory
@@ -122,6 +123,15 @@ def parse_margin(raw: dict, name: str = "margin", config_dir: str = ".") -> Marg
     for vehicle in vehicle_of.values():
         vehicle_config(spec, vehicle)             # range beyond fixed buffers: refused now
     return spec
+
+
+def margin_size(spec: MarginSpec) -> Size:
+    """The rollouts a search flies at most: per vehicle and row, the coarse scan, the
+    bisection inside one coarse interval and its confirming pass; one row per rollout batch."""
+    rows = len(spec.controllers) * len(spec.paths) * len(spec.kinds)
+    interval = max(math.ceil(spec.lattices[k][2] / (spec.coarse_points - 1)) for k in spec.kinds)
+    per_row = spec.coarse_points + math.ceil(math.log2(max(interval, 2))) + interval
+    return forward_size(len(spec.vehicle_of) * rows * per_row, rows, spec.config.dtype)
 
 
 def load_margin(path: str) -> MarginSpec:
@@ -380,12 +390,13 @@ def plot_margins(result: dict, out_file: str) -> None:
 
 
 def run_margin_file(path: str | None, overrides: dict, out_dir: str | None = None,
-                    progress: bool = True) -> dict:
+                    progress: bool = True, max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> dict:
     """The `dcjax margin` command: a TOML config and/or flags (flags win)."""
     raw = read_toml(path, "margin") if path else {}
     raw.update(overrides)
     config_dir = os.path.dirname(os.path.abspath(path)) if path else "."
     spec = parse_margin(raw, name=config_name(path) if path else "margin", config_dir=config_dir)
+    check_size(f"the margin search {spec.name!r}", margin_size(spec), max_memory_gb)
     out_dir = out_dir or os.path.join("results", spec.name)
     result = run_margin(spec, out_dir, progress=progress)
     print(margin_table(result))

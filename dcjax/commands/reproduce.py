@@ -12,7 +12,8 @@ import time
 import jax
 import numpy as np
 
-from dcjax.commands.outputs import atomic_write, provenance, pyplot
+from dcjax.commands.outputs import Progress, atomic_write, provenance, pyplot
+from dcjax.commands.sizing import DEFAULT_MAX_MEMORY_GB, Size, check_size, forward_size
 from dcjax.model.controllers import CONTROLLER_LABELS, CONTROLLER_NAMES, controller
 from dcjax.model.trajectory import SPEC_PATHS, spec_path
 from dcjax.model.vehicle import PRESETS, max_rotor_thrust, scale_delays
@@ -42,7 +43,7 @@ def label_of(vname: str) -> str:
     return VEHICLE_LABELS.get(vname, vname)
 
 
-def run_nominal(config: SimConfig, progress=print, vehicles=None):
+def run_nominal(config: SimConfig, progress: bool = True, vehicles=None):
     """All nominal rollouts with traces. Returns (records, traces[(vehicle, path, ctrl)])."""
     vehicles = vehicles or preset_vehicles()
     records, traces = [], {}
@@ -54,8 +55,8 @@ def run_nominal(config: SimConfig, progress=print, vehicles=None):
             stack([veh] * len(pairs)), stack([controller(c, veh) for _, c in pairs]),
             stack([spec_path(p) for p, _ in pairs]), vcfg, trace=True)
         sat = _saturated_fraction(trace.u, float(max_rotor_thrust(veh)))
-        progress(f"  {vname}: {len(pairs)} rollouts in {time.perf_counter() - t0:.1f} s "
-                 "(including compilation)")
+        Progress(progress).say(f"  {vname}: {len(pairs)} rollouts in "
+                               f"{time.perf_counter() - t0:.1f} s (including compilation)")
         for k, (p, c) in enumerate(pairs):
             records.append({"vehicle": vname, "trajectory": p, "controller": c,
                             "rmse_m": float(metrics.rmse[k]), "max_err_m": float(metrics.max_err[k]),
@@ -65,7 +66,7 @@ def run_nominal(config: SimConfig, progress=print, vehicles=None):
     return records, traces
 
 
-def run_delay_scales(config: SimConfig, scales=DEFAULT_DELAY_SCALES, progress=print,
+def run_delay_scales(config: SimConfig, scales=DEFAULT_DELAY_SCALES, progress: bool = True,
                      vehicles=None):
     """Claim 5: scale every delay-like quantity; the compensators know the scaled values."""
     vehicles = vehicles or preset_vehicles()
@@ -80,8 +81,8 @@ def run_delay_scales(config: SimConfig, scales=DEFAULT_DELAY_SCALES, progress=pr
         m = runner.run_batch(stack(plants), stack([controller(c, v) for v, (_, _, c) in
                                                    zip(plants, combos)]),
                              stack([spec_path(p) for _, p, _ in combos]), vcfg)
-        progress(f"  {vname}: {len(combos)} delay-scaled rollouts in "
-                 f"{time.perf_counter() - t0:.1f} s")
+        Progress(progress).say(f"  {vname}: {len(combos)} delay-scaled rollouts in "
+                               f"{time.perf_counter() - t0:.1f} s")
         for k, (s, p, c) in enumerate(combos):
             out.append({"vehicle": vname, "trajectory": p, "controller": c, "delay_scale": s,
                         "rmse_m": float(m.rmse[k]), "max_err_m": float(m.max_err[k]),
@@ -325,19 +326,32 @@ def plot_paths(traces, path_name, out_file):
     plt.close(fig)
 
 
+def reproduce_size(config: SimConfig, n_vehicles: int, n_scales: int) -> Size:
+    """The nominal rollouts (traced at every physics step, for the figures) and the
+    delay-scaled ones, per vehicle: 5 controllers × 2 paths each."""
+    per = len(CONTROLLER_NAMES) * len(TRAJECTORY_NAMES)
+    steps = round(config.duration / config.dt)
+    return (forward_size(n_vehicles * per, per, config.dtype, trace_steps=steps)
+            + forward_size(n_vehicles * per * n_scales, per * n_scales, config.dtype))
+
+
 def reproduce(out_dir="results/reproduce", config: SimConfig = SimConfig(),
-              delay_scales=DEFAULT_DELAY_SCALES, progress=print, vehicles=None):
+              delay_scales=DEFAULT_DELAY_SCALES, progress: bool = True, vehicles=None,
+              max_memory_gb: float = DEFAULT_MAX_MEMORY_GB):
     """Run the whole experiment and write results.json, table.md and the two figures.
 
     `vehicles` ({label: Vehicle}, default the two presets) flies other airframes through the
     same experiment; the chapter's claims are judged only for the two presets.
     """
+    vehicles = vehicles or preset_vehicles()
+    check_size("the reproduction", reproduce_size(config, len(vehicles), len(delay_scales)),
+               max_memory_gb)
+    say = Progress(progress).say
     os.makedirs(out_dir, exist_ok=True)
     t0 = time.perf_counter()
-    vehicles = vehicles or preset_vehicles()
-    progress(f"nominal experiment (5 controllers × {len(vehicles)} vehicles × 2 paths):")
+    say(f"nominal experiment (5 controllers × {len(vehicles)} vehicles × 2 paths):")
     records, traces = run_nominal(config, progress, vehicles)
-    progress(f"delay-scale study (×{', ×'.join(f'{s:g}' for s in delay_scales)}):")
+    say(f"delay-scale study (×{', ×'.join(f'{s:g}' for s in delay_scales)}):")
     scaled = run_delay_scales(config, delay_scales, progress, vehicles)
     presets = list(vehicles) == list(VEHICLE_NAMES) and all(
         vehicles[v].name == v for v in VEHICLE_NAMES)
@@ -350,5 +364,5 @@ def reproduce(out_dir="results/reproduce", config: SimConfig = SimConfig(),
     table = write_table(records, claims, os.path.join(out_dir, "table.md"), scaled)
     for p, name in (("circle", "fig_circle.png"), ("figure8", "fig_figure8.png")):
         plot_paths(traces, p, os.path.join(out_dir, name))
-    progress(f"done in {time.perf_counter() - t0:.1f} s; wrote {out_dir}/")
+    say(f"done in {time.perf_counter() - t0:.1f} s; wrote {out_dir}/")
     return records, claims, table

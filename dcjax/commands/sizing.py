@@ -19,8 +19,9 @@ LIMIT_FLAG = "--max-memory-gb"
 
 # Host memory a command holds per rollout until its outputs are written: the sweep's points,
 # metrics and result rows (results.csv is assembled from one record per rollout). Measured as
-# the growth of peak RSS between 2 000 and 20 000 rollouts of `sweeps/monte_carlo.toml`.
-HOST_BYTES_PER_ROLLOUT = 4_000
+# the growth of peak RSS with the rollouts of `sweeps/monte_carlo.toml` (1 s flights): 2.6 kB
+# per rollout from 2 000 to 20 000, 2.1 kB from 20 000 to 200 000; rounded up.
+HOST_BYTES_PER_ROLLOUT = 3_000
 # Device memory of one rollout inside a compiled forward program (carry, inputs, outputs):
 # XLA's memory account is 4.9 MB at batch 4096 in float32 (docs/benchmarks.md); float64 doubles.
 DEVICE_BYTES_PER_ROLLOUT = 1_200

@@ -33,6 +33,7 @@ from dcjax.commands.config import (
     parse_vehicles,
 )
 from dcjax.commands.outputs import Progress, atomic_write, config_name, provenance, read_toml
+from dcjax.commands.sizing import DEFAULT_MAX_MEMORY_GB, check_size, forward_size, grid_rollouts
 from dcjax.commands.vehicle_file import vehicle_toml
 from dcjax.errors import DcjaxError, check_choice, check_keys
 from dcjax.model.controllers import controller, known_compensation
@@ -96,8 +97,10 @@ class SweepSpec:
         return len(self.vehicles) * len(self.trajectories) * len(self.controllers) * self.n_points
 
 
-def parse_sweep(raw: dict, name: str = "sweep", config_dir: str = ".") -> SweepSpec:
-    """Validate a sweep config (a dict as read from TOML). Raises DcjaxError."""
+def parse_sweep(raw: dict, name: str = "sweep", config_dir: str = ".",
+                max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> SweepSpec:
+    """Validate a sweep config (a dict as read from TOML). Raises DcjaxError, also when the
+    sweep's estimated memory exceeds `max_memory_gb` (counted before the grid is built)."""
     check_keys("the sweep config", raw, TOP_KEYS)
     vehicle_of = parse_vehicles("vehicles", raw.get("vehicles", ["crazyflie"]), config_dir)
     controllers = parse_controllers("controllers", raw.get("controllers", "all"))
@@ -129,6 +132,11 @@ def parse_sweep(raw: dict, name: str = "sweep", config_dir: str = ".") -> SweepS
                              f"flies {sorted(families)}: use size_scale or sweep that family")
 
     grid_values = {a: parse_grid_axis(f"grid.{a}", s) for a, s in grid.items()}
+    sim = parse_sim_config(raw)
+    n_rollouts = grid_rollouts([len(v) for v in grid_values.values()], samples,
+                               len(vehicle_of) * len(trajectories) * len(controllers))
+    check_size(f"the sweep {str(raw.get('name', name))!r}",
+               forward_size(n_rollouts, chunk, sim.dtype), max_memory_gb)
     mesh = np.meshgrid(*grid_values.values(), indexing="ij") if grid_values else []
     points = {a: m.ravel() for a, m in zip(grid_values, mesh)}
     n_grid = len(next(iter(points.values()))) if points else 1
@@ -146,7 +154,7 @@ def parse_sweep(raw: dict, name: str = "sweep", config_dir: str = ".") -> SweepS
         if np.any(values < 0):
             raise DcjaxError(f"axis {axis!r} must be >= 0 {AXES[axis][1]}, got "
                              f"{float(values.min()):g}")
-    config = _sim_config(vehicle_of, points, parse_sim_config(raw))
+    config = _sim_config(vehicle_of, points, sim)
     return SweepSpec(name=str(raw.get("name", name)), vehicles=tuple(vehicle_of),
                      vehicle_of=vehicle_of, controllers=controllers, trajectories=trajectories,
                      axes=tuple(points), points=points, compensators=compensators,
@@ -166,10 +174,11 @@ def _sim_config(vehicle_of, points, config: SimConfig) -> SimConfig:
     return config
 
 
-def load_sweep(path: str) -> SweepSpec:
+def load_sweep(path: str, max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> SweepSpec:
     """Read and validate a sweep TOML file."""
     return parse_sweep(read_toml(path, "sweep"), name=config_name(path),
-                       config_dir=os.path.dirname(os.path.abspath(path)))
+                       config_dir=os.path.dirname(os.path.abspath(path)),
+                       max_memory_gb=max_memory_gb)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -486,9 +495,10 @@ def finalize(spec: SweepSpec, out_dir: str, chunks, nproc: int = 1) -> dict:
 
 
 def run_sweep_file(path: str, out_dir: str | None = None, resume: bool = False,
-                   progress: bool = True, chunk_size: int | None = None) -> dict:
+                   progress: bool = True, chunk_size: int | None = None,
+                   max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> dict:
     """The `dcjax sweep` command: load, run, print a summary."""
-    spec = load_sweep(path)
+    spec = load_sweep(path, max_memory_gb)
     out_dir = out_dir or os.path.join("results", spec.name)
     meta = run_sweep(spec, out_dir, resume=resume, progress=progress, chunk_size=chunk_size)
     if jax.process_index() == 0:

@@ -45,6 +45,7 @@ from dcjax.commands.outputs import (
     pyplot,
     read_toml,
 )
+from dcjax.commands.sizing import DEFAULT_MAX_MEMORY_GB, Size, check_size, gradient_size
 from dcjax.errors import DcjaxError, check_choice, check_keys, check_number
 from dcjax.model.controllers import Controller, controller, known_compensation, lead_times
 from dcjax.model.trajectory import make_trajectory
@@ -463,10 +464,17 @@ def plot_convergence(result: dict, out_file: str) -> None:
     plt.close(fig)
 
 
+def tune_size(spec: TuneSpec) -> Size:
+    """One gradient step's rollouts (every plant × training path) and their memory."""
+    return gradient_size(len(spec.plants) * len(spec.train), spec.config.duration,
+                         len(spec.free), spec.gradient, spec.config.dtype)
+
+
 def run_tune_file(path: str, out_dir: str | None = None, progress: bool = True,
-                  resume: bool = False) -> dict:
+                  resume: bool = False, max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> dict:
     """The `dcjax tune` command."""
     spec = load_tune(path)
+    check_size(f"the tune {spec.name!r}", tune_size(spec), max_memory_gb)
     out_dir = out_dir or os.path.join("results", spec.name)
     os.makedirs(out_dir, exist_ok=True)
     if os.path.exists(os.path.join(out_dir, "tune.json")) and not resume:
