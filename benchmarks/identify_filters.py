@@ -1,4 +1,4 @@
-"""How much of an identified dead time is the IMU's low-pass filters? (issue 10.)
+"""How much of an identified dead time is the IMU's low-pass filters? (docs/identify.md)
 
     python benchmarks/identify_filters.py [--out results/identify_filters.json]
 

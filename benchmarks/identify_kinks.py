@@ -1,4 +1,4 @@
-"""Do whole-tick kinks in the delay bias or stall identification? (issue 10, "Kinks".)
+"""Do whole-tick kinks in the delay bias or stall identification? (docs/identify.md)
 
     python benchmarks/identify_kinks.py [--out results/identify_kinks.json]
 

@@ -10,7 +10,7 @@ figure-∞ (`closed_loop.setup`). The call index perturbs each call (or moves th
 takes), so XLA cannot hoist the work out of the loop, and every output is summed over the
 calls, so none of it is dead code. Prints a Markdown table (best and median of the repeats,
 and the cost per physics step at each stage's rate in the Crazyflie loop) and writes it as
-JSON. README "Performance", round 2, reads its stage table from this script. The stages alone
+JSON. docs/benchmarks.md reads its stage table from this script. The stages alone
 sum to more than the loop costs: in the loop XLA fuses across them.
 """
 

@@ -1,5 +1,5 @@
-"""Where does a log's roll torque command explain its roll acceleration? (issue 10, README
-"Your vehicle": why the identified model predicts roll and pitch worse than holding the rates.)
+"""Where does a log's roll torque command explain its roll acceleration? (docs/identify.md:
+why the identified model predicts roll and pitch worse than holding the rates.)
 
     python benchmarks/torque_coherence.py data/nanobench/B2_circle_*.csv
 

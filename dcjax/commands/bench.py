@@ -303,8 +303,8 @@ def speedup_over_baselines(records, baselines) -> dict:
 
 def gradient_over_forward(records) -> dict:
     """Each forward-mode gradient's rate over the forward rate of the same controller, batch and
-    dtype in the same run ("grad_fwd_<controller>_<dtype>_batch<batch>"; the issue's target is
-    >= 1/8 for Comb. DC at 4096). Rates count rollout-steps of the primal flight in both."""
+    dtype in the same run ("grad_fwd_<controller>_<dtype>_batch<batch>"; the target of
+    docs/benchmarks.md is >= 1/8 for Comb. DC at 4096). Rates count rollout-steps of the primal flight in both."""
     forward = {(r["controller"], r["dtype"], r["batch"]): r["rollout_steps_per_s"]
                for r in records if r["mode"] == "forward"}
     out = {}

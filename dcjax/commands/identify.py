@@ -302,8 +302,8 @@ def run_notes(spec: IdentifySpec, result: dict) -> list[str]:
     and the motor lag traded against each other across logs, and a refused plant."""
     w, model = spec.windows, result["model"]
     notes = [
-        f"Logs sampled every {w.dt * 1e3:g} ms, fitted in {w.window * 1e3:g} ms windows "
-        f"re-initialised from the measured rates; logged commands held {w.command_hold * 1e3:g} "
+        f"Fitted in {w.window * 1e3:g} ms windows re-initialised from the measured rates, "
+        f"predicted in {w.dt * 1e3:g} ms steps; logged commands held {w.command_hold * 1e3:g} "
         f"ms and moved {model['command_shift_s'] * 1e3:g} ms later so that mixer_delay does "
         "not absorb the hold.",
         (f"IMU filters modelled (gyro {w.gyro_lowpass_hz:g} Hz, accelerometer "

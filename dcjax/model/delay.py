@@ -17,7 +17,7 @@ never recompiles. The read is a weighted sum over the slots, written elementwise
 slot, then a sum over slots) so that XLA fuses it with its neighbours: under vmap on XLA's CPU
 backend this measured +22 % on the whole closed loop against the same sum as a one-hot `@`
 (a batched dot, one kernel of its own) and +7–11 % against a gather of the two taps
-(README "Performance", round 2).
+(docs/benchmarks.md).
 """
 
 from __future__ import annotations

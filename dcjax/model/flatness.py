@@ -7,7 +7,7 @@ column, S(ω_d) = R_dᵀ Ṙ_d and S(ω̇_d) = skew(R_dᵀ R̈_d) (R_dᵀR̈_d =
 being symmetric). Tests check these against finite differences of R_d(t).
 
 The map is written in lanes (`dcjax.model.lanes`, 3-vectors as tuples of scalars): in array form it
-cost a quarter of the closed loop's time at the position rate alone (README "Performance").
+cost a quarter of the closed loop's time at the position rate alone (docs/benchmarks.md).
 """
 
 from __future__ import annotations

@@ -4,10 +4,10 @@ backend compiled badly in array form.
 Under vmap each lane is one contiguous (batch,) array, so the products and sums below become
 plain elementwise loops; the same algebra on (batch, 3) arrays goes through slices, `jnp.cross`
 and stacks. The flatness map (`dcjax.model.flatness`: nine cross products, two unit-vector
-derivatives) cost ~370 ns per rollout and call in array form and ~150 ns in lanes, a quarter of
-the closed loop's time before; in lanes the closed loop runs +11 %. The physics step and the
+derivatives) costs ~370 ns per rollout and call in array form, a quarter of the closed loop's
+time, and ~150 ns in lanes; in lanes the closed loop runs +11 %. The physics step and the
 attitude loop measured no gain in lanes (-15 % and x1.06 for the attitude map alone), so they
-stay arrays (README "Performance", round 2).
+stay arrays (docs/benchmarks.md).
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ NORM_EPS = 1e-12
 # rollout; in the forward-mode gradient its four tangents make it (batch, 4, 4) products, and
 # the mixer's B⁻¹ @ w alone took 16 % of the gradient's time. The matrix-vector products are
 # therefore a multiply and a sum, which fuse with their neighbours: the gradient +30-50 %, the
-# forward rate no slower (README "Performance", ninth stop). `dot` and `matmul_tn` stay dots:
+# forward rate no slower (docs/benchmarks.md). `dot` and `matmul_tn` stay dots:
 # as sums or written out they slowed the gradient by 7-37 %. The flatness map computes in lanes
 # instead (`dcjax.model.lanes`).
 def dot(a, b):

@@ -109,7 +109,7 @@ def sharded_jit(fn, batched: tuple[bool, ...], devices=None, replicated_out: boo
 
 # XLA's CPU backend has two code generators for its fusions. The newer "fusion emitters" (this
 # jaxlib's default) build the closed loop in ~1.5x the time and run it slower: paired on 2
-# devices (README "Performance", round 2), Comb. DC's forward program compiles in 3.6-4.2 s
+# devices (docs/benchmarks.md), Comb. DC's forward program compiles in 3.6-4.2 s
 # instead of 5.4-6.3 s and runs +4 % to +18 % faster at batch 256-16 384, the 4-parameter
 # forward-mode gradient +52-58 %, the Monte-Carlo sweep +24 %, with the same RMSE (float32
 # round-off). So every program here asks for the older one.
@@ -117,8 +117,8 @@ EMITTERS_OFF = {"xla_cpu_use_fusion_emitters": False}
 # It also hands small batched dots and reductions to YNNPACK, one library call each. Since the
 # delay lines are read by an elementwise select-and-sum (`dcjax.model.delay`), those calls only slow
 # the closed loop down: with them on it ran x1.00 at batch 2, -31 % at 32 and -39 % at 256
-# (Comb. DC, 2 devices; at 256 they used to win), the forward-mode gradient -39 % at 256;
-# reverse mode and the NanoBench identification within noise (README "Performance", round 2).
+# (Comb. DC, 2 devices), the forward-mode gradient -39 % at 256;
+# reverse mode and the NanoBench identification within noise (docs/benchmarks.md).
 # So every program turns them off.
 YNN_OFF = {"xla_cpu_experimental_ynn_fusion_type": ""}
 

@@ -1,10 +1,9 @@
 """Flight logs at the boundary: a CSV log read into SI units, validated row by row.
 
-The first piece of identifying a vehicle's actuation delay and motor lag from its logs (the
-`dcjax identify` of issue 10, not built yet): it maps a log's columns to what the model needs —
-time, body rates, body specific force, per-motor commands, battery voltage, attitude and
-position — in SI units, and refuses a log it cannot trust, naming the file, the column and
-the rows. A row is never skipped silently.
+What `dcjax identify` reads a vehicle's actuation delay and motor lag from: it maps a log's
+columns to what the model needs — time, body rates, body specific force, per-motor commands,
+battery voltage, attitude and position — in SI units, and refuses a log it cannot trust,
+naming the file, the column and the rows. A row is never skipped silently.
 
 Formats: `"nanobench"` (NanoBench's Crazyflie 2.1 logs: accelerometer in g, Vicon quaternion
 scalar-last, PWM commands 0-65535), or a `columns` table of the same keys for other CSV logs.

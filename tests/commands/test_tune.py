@@ -23,7 +23,7 @@ from dcjax.errors import DcjaxError
 from dcjax.model.controllers import controller
 from dcjax.model.vehicle import PRESETS
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 # float64 central differences with step 1e-4 in θ on a smooth loss: truncation ~1e-8 relative.
 GRAD_RTOL = 1e-4
 FD_STEP = 1e-4

@@ -102,7 +102,7 @@ def test_baselines_refuse_the_flapping_moment_they_do_not_model():
 
 
 def test_stage_costs_times_every_stage_at_its_rate_in_the_loop(tmp_path):
-    """`benchmarks/stage_costs.py` (README's stage table) times every stage, and weighs each by
+    """`benchmarks/stage_costs.py` (the stage table of docs/benchmarks.md) times every stage, and weighs each by
     how often the Crazyflie loop calls it per physics step (Table 5.1 rates: 1 kHz physics,
     500 Hz attitude and mixer, 100 Hz position)."""
     import json

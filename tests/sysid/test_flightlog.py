@@ -13,7 +13,7 @@ from dcjax import DcjaxError
 from dcjax.model.vehicle import GRAVITY
 from dcjax.sysid.flightlog import load_log, longest_run
 
-DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data")
+DATA = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data")
 CIRCLE = os.path.join(DATA, "nanobench_B2_circle_fast_rep1_excerpt.csv")
 FIGURE8 = os.path.join(DATA, "nanobench_B3_figure8_fast_rep1_excerpt.csv")
 

@@ -25,7 +25,7 @@ from dcjax.sim.closed_loop import rollout
 # rollouts through the constructors: inputs differ by float32 round-off, which the closed loop
 # amplifies to ~1e-5 relative in RMSE (measured 1.1e-5).
 SWEEP_RTOL = 1e-4
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 # The suite's XLA flags (tests/conftest.py: the cheaper backend optimisation) with one device, for
 # the CLI subprocesses that must not see the suite's two.

@@ -1,6 +1,6 @@
 """Bad input gets a clear DcjaxError naming the parameter; nothing is silently wrong.
 
-`BAD_INPUTS` is also the source of the README's table (`python tests/test_validation.py`).
+`BAD_INPUTS` is also the source of the table in docs/errors.md (`python tests/sim/test_validation.py`).
 """
 
 import dataclasses
@@ -20,7 +20,7 @@ from dcjax import DcjaxError, SimConfig
 from dcjax.commands.sweep import parse_sweep
 from dcjax.commands.tune import parse_tune
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 CF = dict(mass=0.033, inertia=(1.57e-5, 1.66e-5, 2.93e-5), arm=0.046, kappa=0.006,
           thrust_to_weight=1.41, motor_gain=20.0, mixer_delay=0.002, position_delay=0.01)
 

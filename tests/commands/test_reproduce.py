@@ -63,3 +63,45 @@ def test_claim_verdicts_follow_the_numbers():
         if (r["vehicle"], r["trajectory"], r["controller"]) == ("crazyflie", "figure8", "pos_dc"):
             r["rmse_m"] = 0.05
     assert evaluate_claims(records, scaled)[2]["verdict"] == "does not hold"
+
+
+# The delay-scale study's ×1 rollouts are the nominal ones, flown by a second program (without
+# the trace): XLA fuses the two differently, measured 1e-6 relative in float32.
+SAME_ROLLOUT_RTOL = 1e-4
+
+
+def test_claims_json_is_the_verdict_of_the_written_numbers(reproduced):
+    """claims.json holds five verdicts, each recomputed here from results.json and
+    delay_scale.json as written, with the run's provenance."""
+    claims = json.loads((reproduced / "claims.json").read_text())
+    records = json.loads((reproduced / "results.json").read_text())["records"]
+    scaled = json.loads((reproduced / "delay_scale.json").read_text())["records"]
+    assert claims["provenance"]["command"] == "reproduce"
+    assert [c["claim"][:2] for c in claims["records"]] == ["1.", "2.", "3.", "4.", "5."]
+    for c in claims["records"]:
+        assert c["verdict"] in ("holds", "partly", "does not hold")
+        assert c["holds"] == (c["verdict"] == "holds") and c["detail"]
+    assert claims["records"] == evaluate_claims(records, scaled)
+
+
+def test_delay_scale_json_covers_every_scale_and_starts_at_the_nominal_rollouts(reproduced):
+    scaled = json.loads((reproduced / "delay_scale.json").read_text())
+    assert scaled["provenance"]["command"] == "reproduce"
+    recs = scaled["records"]
+    keys = {(r["vehicle"], r["trajectory"], r["controller"], r["delay_scale"]) for r in recs}
+    assert len(recs) == len(keys) == 2 * 2 * len(CONTROLLER_NAMES) * 3
+    assert {k[3] for k in keys} == {1.0, 3.0, 6.0}
+    nominal = {(r["vehicle"], r["trajectory"], r["controller"]): r["rmse_m"]
+               for r in json.loads((reproduced / "results.json").read_text())["records"]}
+    for r in recs:
+        assert r["diverged"] in (True, False) and r["rmse_m"] > 0
+        if r["delay_scale"] == 1.0:
+            assert not r["diverged"]
+            assert r["rmse_m"] == pytest.approx(
+                nominal[(r["vehicle"], r["trajectory"], r["controller"])], rel=SAME_ROLLOUT_RTOL)
+    # a scaled plant is harder: Casc. PID, which compensates nothing, is worse at ×3 than at ×1
+    for v in ("intel_aero", "crazyflie"):
+        for p in ("circle", "figure8"):
+            at = {r["delay_scale"]: r for r in recs
+                  if (r["vehicle"], r["trajectory"], r["controller"]) == (v, p, "casc_pid")}
+            assert at[3.0]["diverged"] or at[3.0]["rmse_m"] > at[1.0]["rmse_m"], (v, p)

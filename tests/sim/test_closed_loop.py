@@ -33,7 +33,7 @@ TRACKING_RMSE_BOUND = 0.25   # m
 HOVER_BOUND = 1e-4           # m
 # A vmapped float64 batch against single rollouts: the same arithmetic, fused differently.
 BATCH_RTOL_F64 = 1e-10
-# float32 against float64 on the standard experiments (issue 6): error metrics agree to
+# float32 against float64 on the standard experiments: error metrics agree to
 # 1e-3 relative + 0.1 mm absolute (measured: ~1e-5 relative).
 F32_F64_RTOL, F32_F64_ATOL = 1e-3, 1e-4
 SHORT = SimConfig(duration=4.0)
@@ -101,7 +101,7 @@ def test_new_delays_and_gains_do_not_recompile():
 
 def test_programs_ask_for_the_faster_cpu_codegen_and_fly_the_same_rollouts():
     """Every program asks for XLA's older fusion code generator and no YNNPACK library fusions
-    (both faster, README "Performance"). The programs must fly the rollouts XLA's defaults fly,
+    (both faster, docs/benchmarks.md). The programs must fly the rollouts XLA's defaults fly,
     and the YNNPACK option must really reach the compiler: at 256 rollouts per device XLA's
     defaults hand small dots to YNNPACK (they show in the optimised HLO), ours none."""
     veh = crazyflie()

@@ -1,0 +1,78 @@
+"""The house: the README stays a short guide, the docs cover the public API from its
+docstrings, the version is said one way, and no text speaks of the order the work was done in.
+
+`mkdocs build --strict` itself runs in .ci/run (it needs the `.[docs]` extra); these checks
+need nothing but the repository.
+"""
+
+import pathlib
+import re
+import subprocess
+import sys
+
+import dcjax
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+README_MAX_LINES = 250
+# Words about how the project was made, which a user does not know. Built from pieces so that
+# this file does not match its own pattern.
+ORDINALS = ("first|second|third|fourth|fifth|sixth|seventh|eighth|ninth|tenth|eleventh|"
+            "twelfth")
+HISTORY = re.compile("(" + ORDINALS + ") " + "stop|" + "round" + " [0-9]|" + "lent to"
+                     + " this task|" + "the issue" + "'s|" + "issue" + r" [0-9]+\b",
+                     re.IGNORECASE)
+SCANNED = ("README.md", "CHANGELOG.md", "docs", "dcjax", "tests", "benchmarks", "sweeps",
+           "configs", "mkdocs.yml")
+
+
+def _text_files():
+    for name in SCANNED:
+        path = REPO / name
+        files = [path] if path.is_file() else sorted(path.rglob("*"))
+        for f in files:
+            if f.is_file() and f.suffix in {".md", ".py", ".toml", ".yml", ".txt", ""} \
+                    and "__pycache__" not in f.parts:
+                yield f
+
+
+def test_no_text_speaks_of_the_order_the_work_was_done_in():
+    hits = [f"{f.relative_to(REPO)}:{n}: {line.strip()[:80]}"
+            for f in _text_files()
+            for n, line in enumerate(f.read_text(errors="replace").splitlines(), 1)
+            if HISTORY.search(line)]
+    assert not hits, hits
+
+
+def test_the_readme_is_a_short_guide_whose_links_exist():
+    text = (REPO / "README.md").read_text()
+    assert len(text.splitlines()) <= README_MAX_LINES
+    targets = re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", text)
+    assert any(t.startswith("docs/") for t in targets)
+    missing = [t for t in targets if "://" not in t and not (REPO / t).exists()]
+    assert not missing, missing
+    for command in ("reproduce", "sweep", "tune", "margin", "identify", "vehicle", "bench"):
+        assert f"dcjax {command}" in text, command
+
+
+def test_the_version_is_the_newest_changelog_entry_and_the_cli_says_it():
+    newest = re.search(r"^## \[(\d+\.\d+\.\d+)\] - \d{4}-\d{2}-\d{2}$",
+                       (REPO / "CHANGELOG.md").read_text(), re.MULTILINE)
+    assert newest and newest.group(1) == dcjax.__version__
+    out = subprocess.run([sys.executable, "-m", "dcjax", "--version"], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == f"dcjax {dcjax.__version__}"
+
+
+def test_every_public_name_has_a_docstring_and_a_place_on_the_api_page():
+    api = (REPO / "docs" / "api.md").read_text()
+    documented = set(re.findall(r"^::: dcjax\.(\w+)$", api, re.MULTILINE))
+    callables = [n for n in dcjax.__all__ if callable(getattr(dcjax, n))]
+    assert set(callables) == documented, set(callables) ^ documented
+    undocumented = [n for n in callables if not (getattr(dcjax, n).__doc__ or "").strip()]
+    assert not undocumented, undocumented
+
+
+def test_every_docs_page_is_in_the_site_navigation():
+    nav = (REPO / "mkdocs.yml").read_text()
+    pages = {p.name for p in (REPO / "docs").glob("*.md")}
+    assert pages == set(re.findall(r"(\w+\.md)", nav)), pages
