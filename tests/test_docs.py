@@ -7,10 +7,11 @@ need nothing but the repository.
 
 import pathlib
 import re
-import subprocess
-import sys
+
+import pytest
 
 import dcjax
+from dcjax.commands.cli import main
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 README_MAX_LINES = 250
@@ -54,13 +55,14 @@ def test_the_readme_is_a_short_guide_whose_links_exist():
         assert f"dcjax {command}" in text, command
 
 
-def test_the_version_is_the_newest_changelog_entry_and_the_cli_says_it():
+def test_the_version_is_the_newest_changelog_entry_and_the_cli_says_it(capsys):
     newest = re.search(r"^## \[(\d+\.\d+\.\d+)\] - \d{4}-\d{2}-\d{2}$",
                        (REPO / "CHANGELOG.md").read_text(), re.MULTILINE)
     assert newest and newest.group(1) == dcjax.__version__
-    out = subprocess.run([sys.executable, "-m", "dcjax", "--version"], capture_output=True,
-                         text=True, timeout=60)
-    assert out.returncode == 0 and out.stdout.strip() == f"dcjax {dcjax.__version__}"
+    with pytest.raises(SystemExit) as done:
+        main(["--version"])
+    assert done.value.code == 0
+    assert capsys.readouterr().out.strip() == f"dcjax {dcjax.__version__}"
 
 
 def test_every_public_name_has_a_docstring_and_a_place_on_the_api_page():

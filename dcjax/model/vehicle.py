@@ -111,7 +111,7 @@ def make_vehicle(*, mass, inertia, arm, kappa, thrust_to_weight, motor_gain, mix
                    attitude_hz=float(attitude_hz), mixer_hz=float(mixer_hz))
 
 
-# Where the multirotors this model describes lie, from a 30 g nano-quadrotor to a 50 kg
+# Where the multirotors this model describes lie, from a 10 g nano-quadrotor to a 50 kg
 # heavy-lift vehicle: a value outside is accepted (the model still flies it) but is more likely
 # a unit slip (ms for s, g for kg) than a vehicle. (low, high, unit) per make_vehicle keyword.
 TYPICAL_RANGES = {

@@ -9,8 +9,14 @@ import sys
 import pytest
 
 from dcjax import DcjaxError
-from dcjax.commands.sizing import (HOST_BYTES_PER_ROLLOUT, Size, check_size, forward_size,
-                                   grid_rollouts)
+from dcjax.commands.cli import main
+from dcjax.commands.sizing import (
+    HOST_BYTES_PER_ROLLOUT,
+    Size,
+    check_size,
+    forward_size,
+    grid_rollouts,
+)
 from dcjax.commands.sweep import parse_sweep
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -55,19 +61,20 @@ def test_the_huge_sweep_gets_one_error_line_and_exit_2(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-def test_the_limit_is_a_flag_and_every_rollout_command_checks_it(tmp_path):
-    margin = _dcjax("--max-memory-gb", "0.001", "margin", "--vehicle", "crazyflie",
-                    "--out", str(tmp_path / "m"), cwd=tmp_path)
-    assert margin.returncode == 2 and "the margin search" in margin.stderr, margin.stderr
-    reproduce = _dcjax("--max-memory-gb", "0.01", "reproduce", "--out", str(tmp_path / "r"),
-                       cwd=tmp_path)
-    assert reproduce.returncode == 2 and "the reproduction makes 140 rollouts" in reproduce.stderr
-    tune = _dcjax("--max-memory-gb", "1e-6", "tune",
-                  os.path.join(REPO, "configs", "tune_crazyflie.toml"),
-                  "--out", str(tmp_path / "t"), cwd=tmp_path)
-    assert tune.returncode == 2 and "the tune 'tune_crazyflie'" in tune.stderr, tune.stderr
-    for out in (margin, reproduce, tune):
-        assert len(out.stderr.strip().splitlines()) == 1
+def test_the_limit_is_a_flag_and_every_rollout_command_checks_it(tmp_path, capsys):
+    """Refused in-process (the CLI's main), before any output folder is made."""
+    calls = {"the margin search": ["--max-memory-gb", "0.001", "margin", "--vehicle",
+                                   "crazyflie", "--out", str(tmp_path / "m")],
+             "the reproduction makes 140 rollouts": ["--max-memory-gb", "0.01", "reproduce",
+                                                     "--out", str(tmp_path / "r")],
+             "the tune 'tune_crazyflie'": ["--max-memory-gb", "1e-6", "tune",
+                                           os.path.join(REPO, "configs", "tune_crazyflie.toml"),
+                                           "--out", str(tmp_path / "t")]}
+    for fragment, argv in calls.items():
+        assert main(["--devices", "1", *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("dcjax: error: ") and fragment in err[0], err
+        assert "--max-memory-gb" in err[0]
     assert not any((tmp_path / d).exists() for d in ("m", "r", "t"))
 
 
@@ -76,16 +83,17 @@ def test_a_limit_must_be_positive():
         check_size("x", Size(1, 1.0), 0.0)
 
 
-def test_vehicle_check_warns_far_outside_real_multirotors_and_still_accepts(tmp_path):
+def test_vehicle_check_warns_far_outside_real_multirotors_and_still_accepts(tmp_path, capsys):
     odd = tmp_path / "odd.toml"
     odd.write_text('base = "crazyflie"\nmotor_gain = 1e30\nmixer_delay = 5.0\n')
-    out = _dcjax("vehicle", "check", str(odd), cwd=tmp_path)
-    assert out.returncode == 0 and "ok" in out.stdout
-    warnings = out.stderr.strip().splitlines()
-    assert len(warnings) == 2, out.stderr
+    assert main(["--devices", "1", "vehicle", "check", str(odd)]) == 0
+    out = capsys.readouterr()
+    assert "ok" in out.out
+    warnings = out.err.strip().splitlines()
+    assert len(warnings) == 2, out.err
     assert "motor_gain = 1e+30 1/s is outside the range of real multirotors (2 to 500 1/s)" \
         in warnings[0]
     assert "mixer_delay = 5 s is outside" in warnings[1] and "(0 to 0.1 s)" in warnings[1]
-    fine = _dcjax("vehicle", "check", os.path.join(REPO, "configs", "cf21_nanobench_plant.toml"),
-                  cwd=tmp_path)
-    assert fine.returncode == 0 and fine.stderr == "", fine.stderr
+    plant = os.path.join(REPO, "configs", "cf21_nanobench_plant.toml")
+    assert main(["--devices", "1", "vehicle", "check", plant]) == 0
+    assert capsys.readouterr().err == ""

@@ -1,0 +1,49 @@
+site_name: dcjax
+site_description: A JAX-vectorised, differentiable simulator of multirotors with actuation delays and the controllers that compensate for them.
+docs_dir: docs
+strict: true
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+nav:
+  - Home: index.md
+  - The model: model.md
+  - Commands:
+      - reproduce: reproduce.md
+      - sweep: sweep.md
+      - tune: tune.md
+      - margin: margin.md
+      - identify: identify.md
+      - vehicle files: vehicles.md
+      - config vocabulary: config.md
+  - Python API: api.md
+  - Benchmarks: benchmarks.md
+  - Bad input, faults and long runs: errors.md
+  - Tests: testing.md
+  - Limitations: limitations.md
+markdown_extensions:
+  - tables
+  - admonition
+  - toc:
+      permalink: true
+  - pymdownx.superfences
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: false
+            members_order: source
+            heading_level: 3
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
