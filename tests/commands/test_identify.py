@@ -21,7 +21,20 @@ from dcjax.sysid.fit import (
 DATA = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data")
 EXCERPTS = [os.path.join(DATA, "nanobench_B2_circle_fast_rep1_excerpt.csv"),
             os.path.join(DATA, "nanobench_B3_figure8_fast_rep1_excerpt.csv")]
-
+# One config for the in-process and the CLI run below, so that the second finds the first's
+# programs in the run's compilation cache (the suite's time is mostly compilation).
+EXCERPT_CONFIG = f"""
+name = "excerpt"
+free = ["mixer_delay", "motor_gain", "thrust_scale", "flapping_moment"]
+[logs]
+train = ["{EXCERPTS[0]}"]
+test = ["{EXCERPTS[1]}"]
+[model]
+skip = 0.3
+[fit]
+steps = 20
+grid = {{ mixer_delay = {{ start = 0.0, stop = 0.02, num = 3 }}, motor_time_constant = [0.03, 0.06] }}
+"""
 
 
 @pytest.mark.parametrize("raw, message", [
@@ -56,9 +69,9 @@ def test_a_plant_no_vehicle_can_have_keeps_the_fit_and_writes_no_plant_toml(tmp_
         raise DcjaxError("inertia [4.1e-05, 3.7e-05, 1.3e-04] violates the triangle inequality")
 
     monkeypatch.setattr(identify_module, "plant_vehicle", refuse)
-    spec = parse_identify({"name": "t", "logs": {"train": [EXCERPTS[0]]}, "model": {"skip": 0.3},
-                           "fit": {"steps": 3, "grid": {"mixer_delay": [0.0, 0.01],
-                                                        "motor_time_constant": [0.03, 0.06]}}})
+    cfg = tmp_path / "id.toml"
+    cfg.write_text(EXCERPT_CONFIG)
+    spec = load_identify(str(cfg))
     with pytest.raises(DcjaxError, match="no plant.toml .*triangle inequality.*identify.json and "
                                          "the plots are in"):
         identify(spec, str(tmp_path), progress=False)
@@ -75,22 +88,11 @@ def test_cli_identify_then_evaluate_on_the_shipped_excerpts(tmp_path):
     commands accept (the flapping moment included), and --evaluate of it reproduces the fit's
     own NRMSE."""
     cfg = tmp_path / "id.toml"
-    cfg.write_text(f"""
-name = "excerpt"
-free = ["mixer_delay", "motor_gain", "thrust_scale", "flapping_moment"]
-[logs]
-train = ["{EXCERPTS[0]}"]
-test = ["{EXCERPTS[1]}"]
-[model]
-skip = 0.3
-[fit]
-steps = 20
-grid = {{ mixer_delay = {{ start = 0.0, stop = 0.02, num = 3 }}, motor_time_constant = [0.03, 0.06] }}
-""")
+    cfg.write_text(EXCERPT_CONFIG)
     out = tmp_path / "out"
     env = dict(os.environ)
     run = lambda *args: subprocess.run(  # noqa: E731
-        [sys.executable, "-m", "dcjax", "--devices", "1", "identify", str(cfg), "--out",
+        [sys.executable, "-m", "dcjax", "identify", str(cfg), "--out",
          str(out), "--no-progress", *args], capture_output=True, text=True, env=env, timeout=300)
     done = run()
     assert done.returncode == 0, done.stderr

@@ -1,8 +1,6 @@
 """Vehicle files: written, read back, based on another, refused with the file, key and value."""
 
 import os
-import subprocess
-import sys
 import tomllib
 
 import jax
@@ -12,6 +10,7 @@ import pytest
 
 import dcjax
 from dcjax import DcjaxError, SimConfig
+from dcjax.commands.cli import main
 from dcjax.commands.sweep import parse_sweep, run_sweep
 from dcjax.commands.tune import parse_tune
 from dcjax.commands.vehicle_file import load_vehicle, vehicle_toml
@@ -84,21 +83,18 @@ def test_a_bad_vehicle_file_names_the_file_the_key_and_the_value(tmp_path, what,
         assert fragment in msg, msg
 
 
-def test_vehicle_cli_shows_checks_and_refuses_with_one_error_line(tmp_path):
-    cli = [sys.executable, "-m", "dcjax"]
-    shown = subprocess.run(cli + ["vehicle", "show", "intel_aero"], capture_output=True,
-                           text=True, cwd=REPO, timeout=120)
-    assert shown.returncode == 0
-    assert tomllib.loads(shown.stdout)["mass"] == pytest.approx(2.4)
-    (tmp_path / "a.toml").write_text(shown.stdout)
-    ok = subprocess.run(cli + ["vehicle", "check", str(tmp_path / "a.toml")], capture_output=True,
-                        text=True, cwd=REPO, timeout=120)
-    assert ok.returncode == 0 and "ok" in ok.stdout
+def test_vehicle_cli_shows_checks_and_refuses_with_one_error_line(tmp_path, capsys):
+    """The `vehicle` command through the CLI's main (a process of its own is tested for the
+    traceback-free error in sim/test_validation.py)."""
+    assert main(["vehicle", "show", "intel_aero"]) == 0
+    shown = capsys.readouterr().out
+    assert tomllib.loads(shown)["mass"] == pytest.approx(2.4)
+    (tmp_path / "a.toml").write_text(shown)
+    assert main(["vehicle", "check", str(tmp_path / "a.toml")]) == 0
+    assert "ok" in capsys.readouterr().out
     (tmp_path / "b.toml").write_text('base = "crazyflie"\nmotor_gian = 3.0\n')
-    bad = subprocess.run(cli + ["vehicle", "check", str(tmp_path / "b.toml")],
-                         capture_output=True, text=True, cwd=REPO, timeout=120)
-    assert bad.returncode == 2
-    lines = bad.stderr.strip().splitlines()
+    assert main(["vehicle", "check", str(tmp_path / "b.toml")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("dcjax: error:") and "motor_gain" in lines[0]
 
 
