@@ -44,3 +44,33 @@ def pytest_sessionfinish(session, exitstatus):
         import shutil
 
         shutil.rmtree(CACHE_DIR, ignore_errors=True)
+
+
+# The heaviest test files, heaviest first (seconds measured on 2 cores, summed per file): xdist
+# hands files to whichever worker is free in collection order, so starting with the longest
+# lets the two workers finish together (scheduled from the measured per-file times: 53 s apart in
+# alphabetical order, 1 s in this one). Files not listed follow in their usual order.
+HEAVIEST_FIRST = (
+    "commands/test_sweep.py",          # 80 s
+    "sim/test_baselines.py",           # 73
+    "sim/test_closed_loop.py",         # 71
+    "commands/test_tune.py",           # 70
+    "sysid/test_fit.py",               # 62
+    "commands/test_identify.py",       # 58
+    "sim/test_delays.py",              # 42
+    "commands/test_fuzz.py",           # 37
+    "commands/test_margin.py",         # 35
+    "commands/test_reproduce.py",      # 25
+    "sysid/test_logformats.py",        # 19
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {path: k for k, path in enumerate(HEAVIEST_FIRST)}
+    tests = config.rootpath / "tests"
+
+    def key(item):
+        path = item.path.relative_to(tests).as_posix()
+        return rank.get(path, len(rank))
+
+    items.sort(key=key)          # stable: tests keep their order within a file

@@ -1,4 +1,4 @@
-"""The `dcjax` command line: reproduce, sweep, tune, margin, identify, vehicle, bench.
+"""The `dcjax` command line: reproduce, sweep, tune, margin, identify, log, vehicle, bench.
 
 This module (with the test configuration) is the only place that changes global JAX config:
 `dcjax.sim.runner.configure_jax` creates one CPU device per core (so sharded sweeps use every
@@ -143,6 +143,13 @@ def _cmd_vehicle(args) -> int:
     return 0
 
 
+def _cmd_log(args) -> int:
+    from dcjax.sysid.loginfo import format_info, log_info
+
+    print(format_info(log_info(args.file, args.format)))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="dcjax",
@@ -226,6 +233,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress lines")
     p.set_defaults(func=_cmd_identify)
 
+    p = sub.add_parser("log", help="describe a flight log",
+                       description="What a flight log holds: its format, duration, each channel "
+                                   "with its unit, rate and gaps, and what identify can fit "
+                                   "from it.")
+    lsub = p.add_subparsers(dest="action", required=True)
+    q = lsub.add_parser("info", help="list a log's channels, units, rates and gaps")
+    q.add_argument("file", help="a NanoBench CSV, a Crazyflie micro-SD log or a PX4 ULog")
+    q.add_argument("--format", default=None,
+                   choices=("nanobench", "crazyflie_usd", "px4_ulog"),
+                   help="the log's format (default: from the file)")
+    q.set_defaults(func=_cmd_log)
+
     p = sub.add_parser("vehicle", help="print or check a vehicle file",
                        description="Vehicle files are TOML with make_vehicle's keywords (SI), "
                                    "optionally base = \"crazyflie\" for the rest.")
@@ -252,8 +271,8 @@ def main(argv=None) -> int:
     def _terminate(signum, _frame):
         raise KeyboardInterrupt(f"signal {signum}")
 
-    signal.signal(signal.SIGTERM, _terminate)   # like Ctrl-C: finished chunks stay on disk
-
+    # like Ctrl-C: finished chunks stay on disk; the caller's handler comes back afterwards
+    previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         return args.func(args)
     except DcjaxError as exc:
@@ -262,6 +281,8 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("dcjax: interrupted; finished chunks are saved (use --resume)", file=sys.stderr)
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

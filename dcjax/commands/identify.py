@@ -44,12 +44,13 @@ from dcjax.sysid.fit import (
     make_programs,
     plant_vehicle,
     read_logs,
+    read_logs_noting_gaps,
     scale_of_plant,
     score_logs,
     spread,
     unpack,
 )
-from dcjax.sysid.flightlog import FORMATS
+from dcjax.sysid.flightlog import BINARY_FORMATS, FORMATS
 
 TOP_KEYS = {"name", "vehicle", "format", "columns", "acc_unit", "motor_order", "free", "logs",
             "model", "fit"}
@@ -85,9 +86,10 @@ def parse_identify(raw: dict, name: str = "identify", config_dir: str = ".") -> 
                                    dtype=jnp.float64)
     columns = raw.get("columns")
     fmt = raw.get("format", "nanobench" if columns is None else "columns")
-    if columns is None and fmt not in FORMATS:
-        raise DcjaxError(f"format must be one of {sorted(FORMATS)} (or give a [columns] table), "
-                         f"got {show(fmt)}")
+    known = sorted(FORMATS) + list(BINARY_FORMATS)
+    if fmt not in known and not (fmt == "columns" and columns is not None):
+        raise DcjaxError(f"format must be one of {known} (or give a [columns] table for a CSV "
+                         f"log), got {show(fmt)}")
     if columns is not None and not isinstance(columns, dict):
         raise DcjaxError(f"[columns] must be a table of model key → column name(s), got {show(columns)}")
     order = raw.get("motor_order", list(shooting.NANOBENCH_MOTOR_ORDER))
@@ -193,8 +195,11 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
         stages[name] = now - mark[0]
         mark[0] = now
 
+    gap_notes = []
     if loaded is None:
-        train_w, test_w = read_logs(spec, spec.train), read_logs(spec, spec.test)
+        (train_w, train_gaps), (test_w, test_gaps) = (read_logs_noting_gaps(spec, spec.train),
+                                                      read_logs_noting_gaps(spec, spec.test))
+        gap_notes = train_gaps + test_gaps
     else:
         train_w, test_w = ([shooting.cut_windows(log, spec.windows, spec.motor_order)
                             for log in logs] for logs in loaded)
@@ -207,7 +212,7 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
                            "mixer_delay": float(plant.mixer_delay)}
     except DcjaxError as exc:     # e.g. a fitted inertia no rigid body has: keep the fit
         plant, result["plant"], result["plant_refused"] = None, None, str(exc)
-    result["notes"] = run_notes(spec, result)
+    result["notes"] = run_notes(spec, result) + gap_notes
     lap("evaluate")
     result["seconds"] = time.perf_counter() - t_start
     result["stage_seconds"] = stages

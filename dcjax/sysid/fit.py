@@ -82,14 +82,34 @@ class IdentifySpec:
 
 # ---- data ---------------------------------------------------------------------------------------
 
+MISSING_WORDS = {"vbat": "battery voltage", "quat": "attitude", "pos": "position"}
+
+
 def read_logs(spec: IdentifySpec, entries) -> list:
     """Each entry's windows (DcjaxError naming the file if it cannot be used)."""
-    out = []
+    return read_logs_noting_gaps(spec, entries)[0]
+
+
+def read_logs_noting_gaps(spec: IdentifySpec, entries) -> tuple[list, list]:
+    """Each entry's windows, and one sentence per log that lacks an optional channel saying
+    what the fit then does without it."""
+    out, notes = [], []
     for e in entries:
-        log = load_log(e.path, spec.fmt if spec.columns is None else "columns", spec.columns,
-                       spec.acc_unit, start=e.start, stop=e.stop)
-        out.append(shooting.cut_windows(log, spec.windows, spec.motor_order))
-    return out
+        log = load_log(e.path, spec.fmt, spec.columns, spec.acc_unit, start=e.start,
+                       stop=e.stop)
+        if "flapping_moment" in spec.free and log.missing():
+            raise DcjaxError(f"flapping_moment cannot be fitted from {e.path!r}: the moment "
+                             f"needs the body velocity, and the log has no "
+                             f"{' and no '.join(MISSING_WORDS[k] for k in log.missing())}; "
+                             f"drop flapping_moment from free")
+        out.append(shooting.cut_windows(log, spec.windows, spec.motor_order, spec.cmap.vbat_ref))
+        if log.missing():
+            notes.append(f"{e.label} has no {' and no '.join(MISSING_WORDS[k] for k in log.missing())}"
+                         + (f": its thrust is read at vbat_ref = {spec.cmap.vbat_ref:g} V, without "
+                            "voltage compensation" if log.vbat is None else "")
+                         + ("; windows start level and at rest (no flapping moment)"
+                            if log.pos is None or log.quat is None else "") + ".")
+    return out, notes
 
 
 def channel_variance(data: shooting.LogWindows) -> np.ndarray:

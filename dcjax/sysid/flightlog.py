@@ -6,7 +6,10 @@ battery voltage, attitude and position — in SI units, and refuses a log it can
 naming the file, the column and the rows. A row is never skipped silently.
 
 Formats: `"nanobench"` (NanoBench's Crazyflie 2.1 logs: accelerometer in g, Vicon quaternion
-scalar-last, PWM commands 0-65535), or a `columns` table of the same keys for other CSV logs.
+scalar-last, PWM commands 0-65535), a `columns` table of the same keys for other CSV logs,
+`"crazyflie_usd"` (the Crazyflie micro-SD deck's binary log, `dcjax.sysid.usd`) and
+`"px4_ulog"` (PX4 ULog through pyulog, `dcjax.sysid.ulog`). The battery voltage, attitude and
+position are optional: a log of the IMU and the motor commands alone is a FlightLog too.
 """
 
 from __future__ import annotations
@@ -30,6 +33,19 @@ NANOBENCH = {
     "pos": ("px", "py", "pz"),
 }
 FORMATS = {"nanobench": {"columns": NANOBENCH, "acc_unit": "g"}}
+BINARY_FORMATS = ("crazyflie_usd", "px4_ulog")
+OPTIONAL = ("vbat", "quat", "pos")
+# The micro-SD deck's variables (firmware log names) for each key, in their logged units.
+USD_DEFAULTS = {"gyro": ("gyro.x", "gyro.y", "gyro.z"), "acc": ("acc.x", "acc.y", "acc.z"),
+                "motors": ("motor.m1", "motor.m2", "motor.m3", "motor.m4"),
+                "vbat": ("pm.vbat",),
+                "quat": ("stateEstimate.qw", "stateEstimate.qx", "stateEstimate.qy",
+                         "stateEstimate.qz"),
+                "pos": ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z")}
+DEG = 3.141592653589793 / 180.0
+# PX4 body FRD → dcjax FLU and world NED → a z-up world (x north, y west, z up): flip y and z.
+FRD_TO_FLU = (1.0, -1.0, -1.0)
+ULOG_MIN_HZ = 100.0
 ACC_UNITS = {"g": GRAVITY, "m/s2": 1.0}
 # Plausible ranges in SI units: beyond them a column is in other units or broken.
 LIMITS = {"gyro": (-35.0, 35.0, "rad/s (a 2000 deg/s gyro)"),
@@ -50,9 +66,9 @@ class FlightLog:
         gyro_b: body rates, rad/s, (N, 3).
         acc_b: body specific force (accelerometer), m/s², (N, 3).
         motors: per-motor commands in the log's units, (N, 4).
-        vbat: battery voltage, V, (N,).
-        quat: attitude, unit quaternion (w, x, y, z), body → world, (N, 4).
-        pos: position, world, m, (N, 3).
+        vbat: battery voltage, V, (N,), or None when the log has none.
+        quat: attitude, unit quaternion (w, x, y, z), body → world, (N, 4), or None.
+        pos: position, world, m, (N, 3), or None.
         flight: (first, stop) rows of the longest run with every motor commanded (> 0).
     """
 
@@ -61,10 +77,14 @@ class FlightLog:
     gyro_b: np.ndarray
     acc_b: np.ndarray
     motors: np.ndarray
-    vbat: np.ndarray
-    quat: np.ndarray
-    pos: np.ndarray
+    vbat: np.ndarray | None
+    quat: np.ndarray | None
+    pos: np.ndarray | None
     flight: tuple
+
+    def missing(self) -> tuple:
+        """The optional channels this log lacks ("vbat", "quat", "pos")."""
+        return tuple(k for k in OPTIONAL if getattr(self, k) is None)
 
 
 def _rows(mask) -> str:
@@ -144,6 +164,10 @@ def load_log(path: str, fmt: str = "nanobench", columns: dict | None = None,
     start, stop: keep only the rows with start <= t - t_first <= stop (s), e.g. to cut off a
     corrupted tail; the checks then apply to the rows kept. Row numbers stay the file's.
     """
+    if fmt == "crazyflie_usd":
+        return _usd_log(path, columns, start, stop)
+    if fmt == "px4_ulog":
+        return _ulog_log(path, start, stop)
     if columns is None:
         if fmt not in FORMATS:
             raise DcjaxError(f"format must be one of {sorted(FORMATS)} or a [columns] table, "
@@ -200,3 +224,118 @@ def load_log(path: str, fmt: str = "nanobench", columns: dict | None = None,
     return FlightLog(path=path, t=t - t[0], gyro_b=data["gyro"], acc_b=data["acc"],
                      motors=data["motors"], vbat=data["vbat"][:, 0], quat=data["quat"],
                      pos=data["pos"], flight=flight)
+
+
+def _flight_of(path, motors, names) -> tuple:
+    flight = longest_run(np.all(motors > 0, axis=1))
+    if flight[1] - flight[0] < 2:
+        raise DcjaxError(f"flight log {path!r} has no flight segment: no two consecutive rows "
+                         f"with every motor command > 0 in {list(names)}")
+    return flight
+
+
+def _checked(path, data, names):
+    """The LIMITS checks of `load_log` on arrays already in SI units."""
+    for key, (low, high, unit) in LIMITS.items():
+        if data.get(key) is None:
+            continue
+        arr = data[key].reshape(len(data[key]), -1)
+        for j, c in enumerate(names[key]):
+            out = (arr[:, j] < low) | (arr[:, j] > high) | ~np.isfinite(arr[:, j])
+            if np.any(out):
+                first = int(np.argmax(out))
+                raise DcjaxError(f"flight log {path!r}: {c!r} is outside [{low:g}, {high:g}] "
+                                 f"{unit} or not finite at sample {first} (value "
+                                 f"{arr[first, j]:g}): check its units")
+
+
+def _usd_log(path, columns, start, stop) -> FlightLog:
+    """A micro-SD log on its own samples: acc g → m/s², gyro deg/s → rad/s. start and stop
+    are seconds from the first sample, as for CSV logs."""
+    from dcjax.sysid.usd import read_usd
+
+    log = read_usd(path)
+    names = dict(USD_DEFAULTS)
+    if columns is not None:
+        check_keys("[columns]", columns, NANOBENCH)
+        names.update({k: tuple(v) for k, v in columns.items() if k != "t"})
+    required = ("gyro", "acc", "motors") + tuple(columns or ())   # and every key mapped
+    for key, vars_ in names.items():
+        unknown = [v for v in vars_ if v not in log.values]
+        if unknown and (key in required or len(unknown) < len(vars_)):
+            raise DcjaxError(f"micro-SD log {path!r} has no variable(s) {unknown} for {key}; "
+                             f"it logs {sorted(log.values)}")
+    t = log.times[names["gyro"][0]]
+    keep = _kept_rows(path, t, start, stop)
+    t = t[keep]
+    data = {}
+    for key, vars_ in names.items():
+        if not all(v in log.values for v in vars_):
+            data[key] = None
+            continue
+        cols = [np.interp(t, log.times[v], log.values[v]) if log.times[v] is not t else
+                log.values[v][keep] for v in vars_]
+        data[key] = np.stack(cols, axis=-1)
+    data["gyro"] = data["gyro"] * DEG
+    data["acc"] = data["acc"] * GRAVITY
+    if data["vbat"] is not None:
+        data["vbat"] = data["vbat"][:, 0]
+    step = np.diff(t)
+    if np.any(step <= 0):
+        raise DcjaxError(f"micro-SD log {path!r}: time stamps do not increase at sample "
+                         f"{int(np.argmax(step <= 0)) + 1}")
+    _checked(path, data, names)
+    return FlightLog(path=path, t=t - t[0], gyro_b=data["gyro"], acc_b=data["acc"],
+                     motors=data["motors"], vbat=data["vbat"], quat=data["quat"],
+                     pos=data["pos"], flight=_flight_of(path, data["motors"], names["motors"]))
+
+
+def _ulog_log(path, start, stop) -> FlightLog:
+    """A PX4 ULog on its gyro's samples, in dcjax's frames. Refuses a log whose motor or rate
+    topics are logged below ULOG_MIN_HZ (the defaults log them at 10-50 Hz)."""
+    from dcjax.sysid.ulog import rate_hz, read_ulog
+
+    _, topics = read_ulog(path)
+    motors = next((n for n in ("actuator_motors", "actuator_outputs") if n in topics), None)
+    gyro = next((n for n in ("vehicle_angular_velocity", "sensor_combined") if n in topics
+                 and any(k.startswith(("xyz[", "gyro_rad[")) for k in topics[n][1])), None)
+    if motors is None or gyro is None:
+        raise DcjaxError(f"ULog {path!r} has no "
+                         + " and no ".join(w for w, n in (("actuator_motors or actuator_outputs",
+                                                           motors),
+                                                          ("vehicle_angular_velocity or "
+                                                           "sensor_combined", gyro)) if n is None)
+                         + " topic: identification needs the motor commands and body rates")
+    rates = {n: rate_hz(topics[n][0]) for n in {motors, gyro}}
+    slow = {n: r for n, r in rates.items() if r < ULOG_MIN_HZ}
+    if slow:
+        found = ", ".join(f"{n} at {r:.3g} Hz" for n, r in sorted(rates.items()))
+        raise DcjaxError(f"ULog {path!r} logs {found}: identification needs {ULOG_MIN_HZ:g} Hz "
+                         f"or more; log with the system-identification bit of SDLOG_PROFILE")
+    t_g, f_g = topics[gyro]
+    key = "xyz" if gyro == "vehicle_angular_velocity" else "gyro_rad"
+    flip = np.array(FRD_TO_FLU)
+    keep = _kept_rows(path, t_g, start, stop)
+    t = t_g[keep]
+    gyro_b = np.stack([f_g[f"{key}[{i}]"][keep] for i in range(3)], axis=-1) * flip
+    acc_src = ("vehicle_acceleration", "xyz") if "vehicle_acceleration" in topics else (
+        "sensor_combined", "accelerometer_m_s2")
+    t_a, f_a = topics[acc_src[0]]
+    acc_b = np.stack([np.interp(t, t_a, f_a[f"{acc_src[1]}[{i}]"]) for i in range(3)],
+                     axis=-1) * flip
+    t_m, f_m = topics[motors]
+    field = "control" if motors == "actuator_motors" else "output"
+    cmd = np.stack([np.interp(t, t_m, f_m[f"{field}[{i}]"]) for i in range(4)], axis=-1)
+    vbat = (np.interp(t, topics["battery_status"][0], topics["battery_status"][1]["voltage_v"])
+            if "battery_status" in topics else None)
+    quat = pos = None
+    if "vehicle_attitude" in topics:
+        t_q, f_q = topics["vehicle_attitude"]
+        q = np.stack([np.interp(t, t_q, f_q[f"q[{i}]"]) for i in range(4)], axis=-1)
+        quat = q * np.array([1.0, 1.0, -1.0, -1.0])       # FRD/NED → FLU/z-up
+        quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
+    if "vehicle_local_position" in topics:
+        t_p, f_p = topics["vehicle_local_position"]
+        pos = np.stack([np.interp(t, t_p, f_p[k]) for k in ("x", "y", "z")], axis=-1) * flip
+    return FlightLog(path=path, t=t - t[0], gyro_b=gyro_b, acc_b=acc_b, motors=cmd, vbat=vbat,
+                     quat=quat, pos=pos, flight=_flight_of(path, cmd, (motors,) * 4))

@@ -272,7 +272,10 @@ def command_shift(spec: WindowSpec) -> float:
 def airborne_rows(log: FlightLog, spec: WindowSpec) -> tuple[int, int]:
     """(first, stop) rows of the longest airborne run inside the flight segment, less `skip`."""
     first, stop = log.flight
-    up = log.pos[first:stop, 2] >= log.pos[0, 2] + spec.min_altitude
+    if log.pos is None:          # no position: the whole motors-on segment is the flight
+        up = np.ones(stop - first, bool)
+    else:
+        up = log.pos[first:stop, 2] >= log.pos[0, 2] + spec.min_altitude
     if not np.any(up):
         raise DcjaxError(f"flight log {log.path!r}: the vehicle never climbs {spec.min_altitude:g} m "
                          f"above its first row's height (column pz), so no sample is airborne")
@@ -285,8 +288,13 @@ def airborne_rows(log: FlightLog, spec: WindowSpec) -> tuple[int, int]:
     return a, b
 
 
-def cut_windows(log: FlightLog, spec: WindowSpec, motor_order) -> LogWindows:
-    """A log on the physics grid (from its flight segment's first row) and its windows."""
+def cut_windows(log: FlightLog, spec: WindowSpec, motor_order,
+                vbat_ref: float = DEFAULT_VBAT_REF) -> LogWindows:
+    """A log on the physics grid (from its flight segment's first row) and its windows.
+
+    A log without battery voltage is read at `vbat_ref` (no voltage compensation); without
+    position or attitude each window starts at rest in the body frame (the flapping moment,
+    which needs the body velocity, is then zero) and level (only the rates are integrated)."""
     first = log.flight[0]
     a, b = airborne_rows(log, spec)
     t0 = log.t[first]
@@ -295,7 +303,8 @@ def cut_windows(log: FlightLog, spec: WindowSpec, motor_order) -> LogWindows:
     order = [i - 1 for i in motor_order]
     shifted = grid - command_shift(spec)
     command = np.stack([np.interp(shifted, log.t, log.motors[:, j]) for j in order], axis=-1)
-    vbat = np.interp(grid, log.t, log.vbat)
+    vbat = (np.full(grid.shape, vbat_ref) if log.vbat is None
+            else np.interp(grid, log.t, log.vbat))
     starts, rows = [], []
     t = log.t[a]
     while t + spec.window <= log.t[b - 1] + 1e-9:
@@ -320,9 +329,14 @@ def cut_windows(log: FlightLog, spec: WindowSpec, motor_order) -> LogWindows:
     lag = group_delay(taps, spec.dt)
     hist_t = log.t[starts][:, None] + lag - spec.dt * np.arange(taps.size - 1, -1, -1)
     omega_hist = np.stack([np.interp(hist_t, log.t, log.gyro_b[:, i]) for i in range(3)], axis=-1)
-    vel_world = np.gradient(log.pos, log.t, axis=0)[starts]
-    rot = np.asarray(jax.vmap(quat_to_rotation)(jnp.asarray(log.quat[starts])))  # body → world
-    vel_b0 = np.einsum("wji,wj->wi", rot, vel_world)
+    if log.pos is None or log.quat is None:
+        vel_b0 = np.zeros((len(starts), 3))
+        quat0 = np.tile([1.0, 0.0, 0.0, 0.0], (len(starts), 1))
+    else:
+        vel_world = np.gradient(log.pos, log.t, axis=0)[starts]
+        quat0 = log.quat[starts]
+        rot = np.asarray(jax.vmap(quat_to_rotation)(jnp.asarray(quat0)))  # body → world
+        vel_b0 = np.einsum("wji,wj->wi", rot, vel_world)
     for w, r in enumerate(rows):
         n = len(r)
         time[w, :n] = log.t[r] - log.t[r[0]]
@@ -331,7 +345,7 @@ def cut_windows(log: FlightLog, spec: WindowSpec, motor_order) -> LogWindows:
         acc_z[w, :n] = log.acc_b[r, 2]
         mask[w, 1:n] = 1.0
     return LogWindows(command=command, vbat=vbat, start=start, offset=offset, time=time,
-                      omega0=log.gyro_b[starts], quat0=log.quat[starts], vel_b0=vel_b0,
+                      omega0=log.gyro_b[starts], quat0=quat0, vel_b0=vel_b0,
                       omega_hist=omega_hist,
                       gyro=gyro, acc_z=acc_z, mask=mask)
 

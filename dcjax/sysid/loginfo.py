@@ -1,0 +1,190 @@
+"""What a flight log holds: its format, duration, channels with unit, rate and gaps, and what
+`dcjax identify` can fit from it (`dcjax log info`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+
+from dcjax.errors import DcjaxError, check_choice
+
+FORMATS = ("nanobench", "crazyflie_usd", "px4_ulog")
+# A step longer than this many median steps is a gap.
+GAP_FACTOR = 2.0
+# Identification resolves a dead time of milliseconds only from fast logs.
+MIN_IDENTIFY_HZ = 100.0
+
+# Units of the Crazyflie log variables the micro-SD deck writes (firmware log groups), by
+# group and name; anything else is listed with an empty unit.
+USD_UNITS = {"acc": "g", "gyro": "deg/s", "motor": "PWM (0-65535)", "pm.vbat": "V",
+             "stateEstimate.x": "m", "stateEstimate.y": "m", "stateEstimate.z": "m",
+             "stateEstimate.vx": "m/s", "stateEstimate.vy": "m/s", "stateEstimate.vz": "m/s",
+             "stateEstimate.roll": "deg", "stateEstimate.pitch": "deg",
+             "stateEstimate.yaw": "deg", "stateEstimate.qw": "", "stateEstimate.qx": "",
+             "stateEstimate.qy": "", "stateEstimate.qz": "", "ctrltarget.x": "m",
+             "ctrltarget.y": "m", "ctrltarget.z": "m", "ctrltarget.yaw": "deg"}
+# NanoBench's CSV columns and their units (the Crazyflie client's log variables, resampled).
+CSV_UNITS = {"t": "s", "imu_gyro": "rad/s", "imu_acc": "g", "motor_motor": "PWM (0-65535)",
+             "pwr_pm_vbat": "V", "q": "", "p": "m", "sp_ctrltarget": "m"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Channel:
+    """One logged channel: samples, mean rate, and the steps longer than GAP_FACTOR × median."""
+
+    name: str
+    unit: str
+    samples: int
+    rate_hz: float
+    gaps: int
+    longest_step_s: float
+
+
+@dataclasses.dataclass(frozen=True)
+class LogInfo:
+    """A log's description: channels, and what identification can and cannot use."""
+
+    path: str
+    format: str
+    duration_s: float
+    channels: tuple
+    identify: tuple      # sentences
+
+
+def _channel(name, unit, t) -> Channel:
+    t = np.asarray(t, np.float64)
+    step = np.diff(t)
+    if step.size == 0:
+        return Channel(name, unit, int(t.size), 0.0, 0, 0.0)
+    median = float(np.median(step))
+    rate = (t.size - 1) / (t[-1] - t[0]) if t[-1] > t[0] else 0.0
+    return Channel(name, unit, int(t.size), float(rate),
+                   int(np.sum(step > GAP_FACTOR * median)), float(step.max()))
+
+
+def guess_format(path: str) -> str:
+    """The format of a file from its extension or first byte."""
+    if path.endswith(".ulg"):
+        return "px4_ulog"
+    if path.endswith(".csv"):
+        return "nanobench"
+    try:
+        with open(path, "rb") as f:
+            first = f.read(1)
+    except OSError as exc:
+        raise DcjaxError(f"log {path!r} cannot be read: {exc}") from exc
+    if first == b"\xbc":
+        return "crazyflie_usd"
+    raise DcjaxError(f"log {path!r}: cannot tell its format (not .ulg, .csv or a micro-SD log); "
+                     f"pass --format, one of {list(FORMATS)}")
+
+
+def _usd(path):
+    from dcjax.sysid.usd import read_usd
+
+    log = read_usd(path)
+    channels = []
+    for event in log.events:
+        for name, _ in event.variables:
+            group = name.split(".")[0]
+            unit = USD_UNITS.get(name, USD_UNITS.get(group, ""))
+            channels.append(_channel(name, unit, log.times[name]))
+    t = next(iter(log.times.values()), np.zeros(0))
+    return float(t[-1] - t[0]) if t.size else 0.0, channels
+
+
+def _csv(path):
+    import csv
+
+    try:
+        with open(path, newline="") as f:
+            reader = csv.reader(f)
+            header = next(reader, None) or []
+            times = [float(row[header.index("t")]) for row in reader if row]
+    except (OSError, ValueError) as exc:
+        raise DcjaxError(f"log {path!r} cannot be read as a NanoBench CSV: {exc}") from exc
+    if "t" not in header:
+        raise DcjaxError(f"log {path!r} has no column 't': not a NanoBench CSV")
+    units = lambda c: next((u for p, u in CSV_UNITS.items() if c.startswith(p)), "")  # noqa: E731
+    channels = [_channel(c, units(c), times) for c in header if c != "t"]
+    return (times[-1] - times[0]) if len(times) > 1 else 0.0, channels
+
+
+def _ulog(path):
+    from dcjax.sysid.ulog import read_ulog
+
+    duration, topics = read_ulog(path)
+    return duration, [_channel(name, "", t) for name, (t, _) in sorted(topics.items())]
+
+
+# What identification needs, per format: (what, channel names that carry it).
+NEEDS = {
+    "crazyflie_usd": {"gyro": ("gyro.x",), "accelerometer": ("acc.z",),
+                      "motor commands": ("motor.m1",), "battery voltage": ("pm.vbat",),
+                      "position": ("stateEstimate.x",), "attitude": ("stateEstimate.qw",)},
+    "nanobench": {"gyro": ("imu_gyro_x",), "accelerometer": ("imu_acc_z",),
+                  "motor commands": ("motor_motor_m1",), "battery voltage": ("pwr_pm_vbat",),
+                  "position": ("px",), "attitude": ("qw",)},
+    "px4_ulog": {"gyro": ("vehicle_angular_velocity", "sensor_combined"),
+                 "accelerometer": ("vehicle_acceleration", "sensor_combined"),
+                 "motor commands": ("actuator_motors", "actuator_outputs"),
+                 "battery voltage": ("battery_status",),
+                 "position": ("vehicle_local_position",), "attitude": ("vehicle_attitude",)},
+}
+
+
+def identify_use(fmt: str, channels) -> tuple:
+    """Sentences: which of identification's inputs the log has, at what rate, and what follows."""
+    by_name = {c.name: c for c in channels}
+    have = {}
+    for what, names in NEEDS[fmt].items():
+        found = [by_name[n] for n in names if n in by_name]
+        have[what] = max(found, key=lambda c: c.rate_hz) if found else None
+    out = []
+    core = ("gyro", "accelerometer", "motor commands")
+    missing = [w for w in core if have[w] is None]
+    if missing:
+        out.append(f"identify cannot run: no {', no '.join(missing)}")
+    else:
+        slow = [f"{w} {have[w].name} at {have[w].rate_hz:.3g} Hz" for w in core
+                if have[w].rate_hz < MIN_IDENTIFY_HZ]
+        if slow:
+            out.append(f"identify refuses it: {'; '.join(slow)}, below {MIN_IDENTIFY_HZ:g} Hz"
+                       + (" (log with the system-identification bit of SDLOG_PROFILE)"
+                          if fmt == "px4_ulog" else ""))
+        else:
+            rates = ", ".join(f"{w} {have[w].rate_hz:.4g} Hz" for w in core)
+            out.append(f"identify can fit mixer_delay, motor_gain and thrust_scale from {rates}")
+    if have["battery voltage"] is None:
+        out.append("no battery voltage: the thrust scale is fitted without voltage "
+                   "compensation")
+    if have["position"] is None or have["attitude"] is None:
+        out.append("no position or attitude: flapping_moment cannot be fitted, and there is "
+                   "no pose to hold a simulation against")
+    return tuple(out)
+
+
+def log_info(path: str, fmt: str | None = None) -> LogInfo:
+    """Describe a log (format guessed from the file when `fmt` is None)."""
+    if not os.path.exists(path):
+        raise DcjaxError(f"log {path!r} does not exist")
+    fmt = check_choice("format", fmt, FORMATS) if fmt else guess_format(path)
+    duration, channels = {"crazyflie_usd": _usd, "nanobench": _csv, "px4_ulog": _ulog}[fmt](path)
+    return LogInfo(path=path, format=fmt, duration_s=duration, channels=tuple(channels),
+                   identify=identify_use(fmt, channels))
+
+
+def format_info(info: LogInfo) -> str:
+    """The text `dcjax log info` prints."""
+    width = max((len(c.name) for c in info.channels), default=7)
+    lines = [f"{info.path}: {info.format}, {info.duration_s:.1f} s, "
+             f"{len(info.channels)} channels",
+             f"  {'channel':<{width}}  {'unit':<14} {'samples':>8} {'rate (Hz)':>10} "
+             f"{'gaps':>5} {'longest step (ms)':>18}"]
+    for c in info.channels:
+        lines.append(f"  {c.name:<{width}}  {c.unit:<14} {c.samples:>8} {c.rate_hz:>10.4g} "
+                     f"{c.gaps:>5} {c.longest_step_s * 1e3:>18.3g}")
+    lines += [f"  {s}" for s in info.identify]
+    return "\n".join(lines)

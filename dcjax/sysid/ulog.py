@@ -1,0 +1,45 @@
+"""PX4 ULog files, through `pyulog` (the optional `.[logs]` extra), read into topics.
+
+Each logged topic instance becomes one entry: its time stamps (s from the log's start) and its
+fields as float arrays. Frames are converted where a FlightLog is built
+(`dcjax.sysid.flightlog`): PX4's body frame is FRD and its world frame NED, dcjax's are FLU and
+a z-up world (docs/identify.md, "Log formats").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dcjax.errors import DcjaxError
+
+INSTALL = "reading PX4 ULog files needs pyulog: pip install -e '.[logs]'"
+
+
+def read_ulog(path: str) -> tuple[float, dict]:
+    """(duration s, {topic: (t (N,) s, {field: (N,)})}); a topic logged in several instances
+    is named "topic[i]" for instance i > 0. Raises DcjaxError for a file pyulog cannot read,
+    or when pyulog is not installed (naming the extra to install)."""
+    try:
+        from pyulog import ULog
+    except ImportError as exc:
+        raise DcjaxError(INSTALL) from exc
+    try:
+        ulog = ULog(path)
+    except FileNotFoundError as exc:
+        raise DcjaxError(f"ULog file {path!r} does not exist") from exc
+    except Exception as exc:  # noqa: BLE001 - pyulog raises bare exceptions on bad files
+        raise DcjaxError(f"ULog file {path!r} cannot be read: {exc}") from exc
+    start = ulog.start_timestamp
+    topics = {}
+    for d in ulog.data_list:
+        name = d.name if d.multi_id == 0 else f"{d.name}[{d.multi_id}]"
+        t = (np.asarray(d.data["timestamp"], np.float64) - start) * 1e-6
+        fields = {k: np.asarray(v, np.float64) for k, v in d.data.items() if k != "timestamp"}
+        topics[name] = (t, fields)
+    return (ulog.last_timestamp - start) * 1e-6, topics
+
+
+def rate_hz(t) -> float:
+    """Mean sample rate of time stamps `t` (s); 0 for fewer than two."""
+    t = np.asarray(t)
+    return float((t.size - 1) / (t[-1] - t[0])) if t.size > 1 and t[-1] > t[0] else 0.0
