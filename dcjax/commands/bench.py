@@ -319,7 +319,7 @@ def gradient_over_forward(records) -> dict:
 def run_bench(quick: bool = False, out_file: str = "results/bench.json", progress: bool = True,
               vehicle=None, vehicle_label: str = "crazyflie") -> dict:
     """The whole suite (quick: forward float32 at batch 4096 for every controller, a warmed call
-    timed twice, compile time and the baselines, in about a minute on 2 cores), flown by
+    timed twice, compile time and the baselines, in 1-2 minutes on 2 cores), flown by
     `vehicle` (default the Crazyflie preset)."""
     if vehicle is not None and has_flapping_moment(vehicle):
         raise DcjaxError(f"dcjax bench times the chapter's plant, against baselines that do not "

@@ -215,7 +215,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_margin)
 
     p = sub.add_parser("bench", help="measure rollout throughput")
-    p.add_argument("--quick", action="store_true", help="a subset that finishes in about a minute")
+    p.add_argument("--quick", action="store_true",
+                   help="a subset: every controller at batch 4096, warmed, and the baselines "
+                        "(1-2 minutes)")
     p.add_argument("--out", default="results/bench.json", help="JSON output file")
     p.add_argument("--vehicle", default=None, metavar="NAME|FILE",
                    help="preset or vehicle file to fly (default: crazyflie)")

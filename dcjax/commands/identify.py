@@ -1,14 +1,9 @@
 """`dcjax identify`: a vehicle's actuation delay, motor lag and thrust scale from its flight logs.
 
-The model is `dcjax.sysid.shooting` (docs/model.md §8). The fit:
-1. the loss over a (mixer_delay × motor time constant) grid, in one batched call, at the
-   thrust scale that matches the mean accelerometer (closed form);
-2. Adam (optax) from the grid's best point, with reverse- or forward-mode gradients, on all
-   training logs jointly;
-3. the same fit on every log alone, vmapped over logs, for the per-log estimates and their
-   spread (the `uncertainty`).
-Outputs: identify.json, plant.toml (the base vehicle with the identified values) and three
-plots. `--evaluate PLANT.toml` scores a vehicle on the config's logs without fitting.
+The config is read here (keys: docs/identify.md); the fit is `dcjax.sysid.fit` and the model
+`dcjax.sysid.shooting` (docs/model.md §8). Outputs: identify.json (estimates, spread, scores,
+notes on this fit), plant.toml (the base vehicle with the identified values) and three plots.
+`--evaluate PLANT.toml` scores a vehicle on the config's logs without fitting.
 """
 
 from __future__ import annotations
