@@ -265,25 +265,26 @@ def _usd_log(path, columns, start, stop) -> FlightLog:
         if unknown and (key in required or len(unknown) < len(vars_)):
             raise DcjaxError(f"micro-SD log {path!r} has no variable(s) {unknown} for {key}; "
                              f"it logs {sorted(log.values)}")
-    t = log.times[names["gyro"][0]]
-    keep = _kept_rows(path, t, start, stop)
-    t = t[keep]
+    clock = log.times[names["gyro"][0]]
+    step = np.diff(clock)
+    if np.any(step <= 0):
+        raise DcjaxError(f"micro-SD log {path!r}: time stamps do not increase at sample "
+                         f"{int(np.argmax(step <= 0)) + 1}")
+    keep = _kept_rows(path, clock, start, stop)
+    t = clock[keep]
     data = {}
     for key, vars_ in names.items():
         if not all(v in log.values for v in vars_):
             data[key] = None
             continue
-        cols = [np.interp(t, log.times[v], log.values[v]) if log.times[v] is not t else
-                log.values[v][keep] for v in vars_]
+        # a variable of the gyro's event shares its samples; another event's is resampled
+        cols = [log.values[v][keep] if log.times[v] is clock else
+                np.interp(t, log.times[v], log.values[v]) for v in vars_]
         data[key] = np.stack(cols, axis=-1)
     data["gyro"] = data["gyro"] * DEG
     data["acc"] = data["acc"] * GRAVITY
     if data["vbat"] is not None:
         data["vbat"] = data["vbat"][:, 0]
-    step = np.diff(t)
-    if np.any(step <= 0):
-        raise DcjaxError(f"micro-SD log {path!r}: time stamps do not increase at sample "
-                         f"{int(np.argmax(step <= 0)) + 1}")
     _checked(path, data, names)
     return FlightLog(path=path, t=t - t[0], gyro_b=data["gyro"], acc_b=data["acc"],
                      motors=data["motors"], vbat=data["vbat"], quat=data["quat"],
