@@ -226,11 +226,16 @@ def load_log(path: str, fmt: str = "nanobench", columns: dict | None = None,
                      pos=data["pos"], flight=flight)
 
 
-def _flight_of(path, motors, names) -> tuple:
-    flight = longest_run(np.all(motors > 0, axis=1))
+def _flight_of(path, motors, names, posed: bool) -> tuple:
+    """The flight segment: the longest run with every motor commanded, as for CSV logs, when
+    the log has a pose to gate the airborne part on; without one, the longest run with any
+    motor commanded, since an excitation manoeuvre drives single motors to zero in flight."""
+    on = np.all(motors > 0, axis=1) if posed else np.any(motors > 0, axis=1)
+    flight = longest_run(on)
     if flight[1] - flight[0] < 2:
         raise DcjaxError(f"flight log {path!r} has no flight segment: no two consecutive rows "
-                         f"with every motor command > 0 in {list(names)}")
+                         f"with {'every' if posed else 'any'} motor command > 0 in "
+                         f"{list(names)}")
     return flight
 
 
@@ -288,7 +293,8 @@ def _usd_log(path, columns, start, stop) -> FlightLog:
     _checked(path, data, names)
     return FlightLog(path=path, t=t - t[0], gyro_b=data["gyro"], acc_b=data["acc"],
                      motors=data["motors"], vbat=data["vbat"], quat=data["quat"],
-                     pos=data["pos"], flight=_flight_of(path, data["motors"], names["motors"]))
+                     pos=data["pos"], flight=_flight_of(path, data["motors"], names["motors"],
+                                                        posed=data["pos"] is not None))
 
 
 def _ulog_log(path, start, stop) -> FlightLog:
@@ -339,4 +345,5 @@ def _ulog_log(path, start, stop) -> FlightLog:
         t_p, f_p = topics["vehicle_local_position"]
         pos = np.stack([np.interp(t, t_p, f_p[k]) for k in ("x", "y", "z")], axis=-1) * flip
     return FlightLog(path=path, t=t - t[0], gyro_b=gyro_b, acc_b=acc_b, motors=cmd, vbat=vbat,
-                     quat=quat, pos=pos, flight=_flight_of(path, cmd, (motors,) * 4))
+                     quat=quat, pos=pos, flight=_flight_of(path, cmd, (motors,) * 4,
+                                                           posed=pos is not None))

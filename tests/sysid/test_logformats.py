@@ -94,6 +94,19 @@ def test_a_micro_sd_log_becomes_a_flight_log_in_si_units_without_pose_or_battery
     assert log.flight == (0, 3000)
 
 
+def test_without_a_pose_a_motor_at_zero_in_flight_does_not_end_the_flight(tmp_path):
+    """An excitation drives single motors to 0 in flight: with no height to gate on, the
+    flight segment is where any motor is commanded."""
+    data = bytearray(open(USD, "rb").read()[:-4])
+    m1 = HEADER_BYTES + 2 + 8 + 6 * 4                 # motor.m1 in a record
+    for k in range(1000, 1010):
+        struct.pack_into("<I", data, m1 + k * RECORD.size, 0)
+    path = tmp_path / "zero_m1"
+    path.write_bytes(_with_crc(bytes(data)))
+    log = load_log(str(path), "crazyflie_usd")
+    assert np.sum(log.motors[:, 0] == 0) == 10 and log.flight == (0, 3000)
+
+
 def test_an_unknown_variable_in_the_map_is_refused_with_what_the_log_has():
     with pytest.raises(DcjaxError, match=r"no variable\(s\) \['pm.vbatt'\] for vbat; it logs "
                                          r"\['acc.x'"):
