@@ -12,11 +12,7 @@ import argparse
 import signal
 import sys
 
-
-def _version() -> str:
-    from dcjax import __version__
-
-    return __version__
+from dcjax import __version__  # the package is imported already: this module lives in it
 
 
 def _vehicle_args(entries) -> dict:
@@ -162,7 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-memory-gb", type=float, default=8.0, metavar="GB",
                         help="refuse a request whose estimated memory exceeds this "
                              "(default 8; docs/errors.md)")
-    parser.add_argument("--version", action="version", version=f"dcjax {_version()}")
+    parser.add_argument("--version", action="version", version=f"dcjax {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("reproduce", help="run the chapter's experiment and check its claims")

@@ -40,7 +40,8 @@ class Size:
     memory_bytes: float
 
     def __add__(self, other: Size) -> Size:
-        return Size(self.rollouts + other.rollouts, max(self.memory_bytes, other.memory_bytes))
+        """Both parts of one request (an upper bound: every part's memory counted)."""
+        return Size(self.rollouts + other.rollouts, self.memory_bytes + other.memory_bytes)
 
 
 def forward_size(rollouts: int, batch: int, dtype: str = "float32",

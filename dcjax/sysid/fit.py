@@ -27,7 +27,7 @@ from dcjax.errors import DcjaxError
 from dcjax.model.vehicle import GRAVITY, Vehicle, make_vehicle
 from dcjax.sim import runner
 from dcjax.sysid import shooting
-from dcjax.sysid.flightlog import load_log
+from dcjax.sysid.flightlog import CHANNEL_WORDS, load_log
 
 FREE = ("mixer_delay", "motor_gain", "thrust_scale", "inertia", "flapping_moment", "arm",
         "kappa")
@@ -82,7 +82,8 @@ class IdentifySpec:
 
 # ---- data ---------------------------------------------------------------------------------------
 
-MISSING_WORDS = {"vbat": "battery voltage", "quat": "attitude", "pos": "position"}
+def _lacks(keys) -> str:
+    return " and no ".join(CHANNEL_WORDS[k] for k in keys)
 
 
 def read_logs(spec: IdentifySpec, entries) -> list:
@@ -97,18 +98,19 @@ def read_logs_noting_gaps(spec: IdentifySpec, entries) -> tuple[list, list]:
     for e in entries:
         log = load_log(e.path, spec.fmt, spec.columns, spec.acc_unit, start=e.start,
                        stop=e.stop)
-        if "flapping_moment" in spec.free and log.missing():
+        missing = log.missing()
+        no_pose = [k for k in ("quat", "pos") if k in missing]
+        if "flapping_moment" in spec.free and no_pose:
             raise DcjaxError(f"flapping_moment cannot be fitted from {e.path!r}: the moment "
-                             f"needs the body velocity, and the log has no "
-                             f"{' and no '.join(MISSING_WORDS[k] for k in log.missing())}; "
+                             f"needs the body velocity, and the log has no {_lacks(no_pose)}; "
                              f"drop flapping_moment from free")
         out.append(shooting.cut_windows(log, spec.windows, spec.motor_order, spec.cmap.vbat_ref))
-        if log.missing():
-            notes.append(f"{e.label} has no {' and no '.join(MISSING_WORDS[k] for k in log.missing())}"
-                         + (f": its thrust is read at vbat_ref = {spec.cmap.vbat_ref:g} V, without "
-                            "voltage compensation" if log.vbat is None else "")
+        if missing:
+            notes.append(f"{e.label} has no {_lacks(missing)}"
+                         + (f": its thrust is read at vbat_ref = {spec.cmap.vbat_ref:g} V, "
+                            "without voltage compensation" if log.vbat is None else "")
                          + ("; windows start level and at rest (no flapping moment)"
-                            if log.pos is None or log.quat is None else "") + ".")
+                            if no_pose else "") + ".")
     return out, notes
 
 

@@ -35,6 +35,9 @@ NANOBENCH = {
 FORMATS = {"nanobench": {"columns": NANOBENCH, "acc_unit": "g"}}
 BINARY_FORMATS = ("crazyflie_usd", "px4_ulog")
 OPTIONAL = ("vbat", "quat", "pos")
+# What each FlightLog channel is, in words, for messages and notes.
+CHANNEL_WORDS = {"gyro": "gyro", "acc": "accelerometer", "motors": "motor commands",
+                 "vbat": "battery voltage", "quat": "attitude", "pos": "position"}
 # The micro-SD deck's variables (firmware log names) for each key, in their logged units.
 USD_DEFAULTS = {"gyro": ("gyro.x", "gyro.y", "gyro.z"), "acc": ("acc.x", "acc.y", "acc.z"),
                 "motors": ("motor.m1", "motor.m2", "motor.m3", "motor.m4"),
@@ -45,7 +48,15 @@ USD_DEFAULTS = {"gyro": ("gyro.x", "gyro.y", "gyro.z"), "acc": ("acc.x", "acc.y"
 DEG = 3.141592653589793 / 180.0
 # PX4 body FRD → dcjax FLU and world NED → a z-up world (x north, y west, z up): flip y and z.
 FRD_TO_FLU = (1.0, -1.0, -1.0)
-ULOG_MIN_HZ = 100.0
+# Identification resolves a dead time of milliseconds only from logs at least this fast; a log
+# whose stamps jitter around that rate meets it (a 100 Hz NanoBench log measures 99.99 Hz).
+MIN_IDENTIFY_HZ = 100.0
+RATE_TOL = 0.05
+
+
+def too_slow(rate_hz: float) -> bool:
+    """A channel logged too slowly to identify a dead time from."""
+    return rate_hz < MIN_IDENTIFY_HZ * (1.0 - RATE_TOL)
 ACC_UNITS = {"g": GRAVITY, "m/s2": 1.0}
 # Plausible ranges in SI units: beyond them a column is in other units or broken.
 LIMITS = {"gyro": (-35.0, 35.0, "rad/s (a 2000 deg/s gyro)"),
@@ -299,51 +310,46 @@ def _usd_log(path, columns, start, stop) -> FlightLog:
 
 def _ulog_log(path, start, stop) -> FlightLog:
     """A PX4 ULog on its gyro's samples, in dcjax's frames. Refuses a log whose motor or rate
-    topics are logged below ULOG_MIN_HZ (the defaults log them at 10-50 Hz)."""
-    from dcjax.sysid.ulog import rate_hz, read_ulog
+    topics are logged below MIN_IDENTIFY_HZ (the defaults log them at 10-50 Hz)."""
+    from dcjax.sysid.ulog import TOPICS, rate_hz, read_ulog, source
 
     _, topics = read_ulog(path)
-    motors = next((n for n in ("actuator_motors", "actuator_outputs") if n in topics), None)
-    gyro = next((n for n in ("vehicle_angular_velocity", "sensor_combined") if n in topics
-                 and any(k.startswith(("xyz[", "gyro_rad[")) for k in topics[n][1])), None)
-    if motors is None or gyro is None:
-        raise DcjaxError(f"ULog {path!r} has no "
-                         + " and no ".join(w for w, n in (("actuator_motors or actuator_outputs",
-                                                           motors),
-                                                          ("vehicle_angular_velocity or "
-                                                           "sensor_combined", gyro)) if n is None)
-                         + " topic: identification needs the motor commands and body rates")
-    rates = {n: rate_hz(topics[n][0]) for n in {motors, gyro}}
-    slow = {n: r for n, r in rates.items() if r < ULOG_MIN_HZ}
-    if slow:
+    src = {key: source(topics, key) for key in TOPICS}
+    lacking = [" or ".join(t for t, _ in TOPICS[k]) for k in ("motors", "gyro") if not src[k]]
+    if lacking:
+        raise DcjaxError(f"ULog {path!r} has no {' and no '.join(lacking)} topic: "
+                         "identification needs the motor commands and body rates")
+    rates = {src[k][0]: rate_hz(topics[src[k][0]][0]) for k in ("motors", "gyro")}
+    if any(too_slow(r) for r in rates.values()):
         found = ", ".join(f"{n} at {r:.3g} Hz" for n, r in sorted(rates.items()))
-        raise DcjaxError(f"ULog {path!r} logs {found}: identification needs {ULOG_MIN_HZ:g} Hz "
-                         f"or more; log with the system-identification bit of SDLOG_PROFILE")
-    t_g, f_g = topics[gyro]
-    key = "xyz" if gyro == "vehicle_angular_velocity" else "gyro_rad"
-    flip = np.array(FRD_TO_FLU)
+        raise DcjaxError(f"ULog {path!r} logs {found}: identification needs "
+                         f"{MIN_IDENTIFY_HZ:g} Hz or more; log with the system-identification "
+                         f"bit of SDLOG_PROFILE")
+    t_g = topics[src["gyro"][0]][0]
     keep = _kept_rows(path, t_g, start, stop)
     t = t_g[keep]
-    gyro_b = np.stack([f_g[f"{key}[{i}]"][keep] for i in range(3)], axis=-1) * flip
-    acc_src = ("vehicle_acceleration", "xyz") if "vehicle_acceleration" in topics else (
-        "sensor_combined", "accelerometer_m_s2")
-    t_a, f_a = topics[acc_src[0]]
-    acc_b = np.stack([np.interp(t, t_a, f_a[f"{acc_src[1]}[{i}]"]) for i in range(3)],
-                     axis=-1) * flip
-    t_m, f_m = topics[motors]
-    field = "control" if motors == "actuator_motors" else "output"
-    cmd = np.stack([np.interp(t, t_m, f_m[f"{field}[{i}]"]) for i in range(4)], axis=-1)
-    vbat = (np.interp(t, topics["battery_status"][0], topics["battery_status"][1]["voltage_v"])
-            if "battery_status" in topics else None)
-    quat = pos = None
-    if "vehicle_attitude" in topics:
-        t_q, f_q = topics["vehicle_attitude"]
-        q = np.stack([np.interp(t, t_q, f_q[f"q[{i}]"]) for i in range(4)], axis=-1)
-        quat = q * np.array([1.0, 1.0, -1.0, -1.0])       # FRD/NED → FLU/z-up
+
+    def on_gyro_clock(key, fields):
+        """The key's fields resampled onto the kept gyro samples, (N, len(fields))."""
+        if src[key] is None:
+            return None
+        t_k, values = topics[src[key][0]]
+        return np.stack([np.interp(t, t_k, values[f]) for f in fields], axis=-1)
+
+    flip = np.array(FRD_TO_FLU)
+    vector = lambda key, n: [f"{src[key][1]}[{i}]" for i in range(n)] if src[key] else []  # noqa: E731
+    gyro_b = on_gyro_clock("gyro", vector("gyro", 3)) * flip
+    acc_b = on_gyro_clock("acc", vector("acc", 3)) * flip
+    cmd = on_gyro_clock("motors", vector("motors", 4))
+    vbat = on_gyro_clock("vbat", ["voltage_v"])
+    vbat = None if vbat is None else vbat[:, 0]
+    quat = on_gyro_clock("quat", vector("quat", 4))
+    if quat is not None:                 # FRD/NED → FLU/z-up: (w, x, -y, -z)
+        quat = quat * np.array([1.0, 1.0, -1.0, -1.0])
         quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
-    if "vehicle_local_position" in topics:
-        t_p, f_p = topics["vehicle_local_position"]
-        pos = np.stack([np.interp(t, t_p, f_p[k]) for k in ("x", "y", "z")], axis=-1) * flip
+    pos = on_gyro_clock("pos", ["x", "y", "z"])
+    pos = None if pos is None else pos * flip
+    motors = src["motors"][0]
     return FlightLog(path=path, t=t - t[0], gyro_b=gyro_b, acc_b=acc_b, motors=cmd, vbat=vbat,
                      quat=quat, pos=pos, flight=_flight_of(path, cmd, (motors,) * 4,
                                                            posed=pos is not None))

@@ -9,12 +9,13 @@ import os
 import numpy as np
 
 from dcjax.errors import DcjaxError, check_choice
+from dcjax.sysid.flightlog import CHANNEL_WORDS, MIN_IDENTIFY_HZ, NANOBENCH, USD_DEFAULTS, too_slow
+from dcjax.sysid.ulog import TOPICS as ULOG_TOPICS
+from dcjax.sysid.ulog import rate_hz
 
 FORMATS = ("nanobench", "crazyflie_usd", "px4_ulog")
 # A step longer than this many median steps is a gap.
 GAP_FACTOR = 2.0
-# Identification resolves a dead time of milliseconds only from fast logs.
-MIN_IDENTIFY_HZ = 100.0
 
 # Units of the Crazyflie log variables the micro-SD deck writes (firmware log groups), by
 # group and name; anything else is listed with an empty unit.
@@ -26,8 +27,14 @@ USD_UNITS = {"acc": "g", "gyro": "deg/s", "motor": "PWM (0-65535)", "pm.vbat": "
              "stateEstimate.qy": "", "stateEstimate.qz": "", "ctrltarget.x": "m",
              "ctrltarget.y": "m", "ctrltarget.z": "m", "ctrltarget.yaw": "deg"}
 # NanoBench's CSV columns and their units (the Crazyflie client's log variables, resampled).
-CSV_UNITS = {"t": "s", "imu_gyro": "rad/s", "imu_acc": "g", "motor_motor": "PWM (0-65535)",
-             "pwr_pm_vbat": "V", "q": "", "p": "m", "sp_ctrltarget": "m"}
+# Columns whose unit we know; any other is listed with an empty unit rather than a guess.
+CSV_UNITS = {**{f"imu_gyro_{a}": "rad/s" for a in "xyz"}, **{f"imu_acc_{a}": "g" for a in "xyz"},
+             **{f"motor_motor_m{i}": "PWM (0-65535)" for i in range(1, 5)},
+             **{f"p{a}": "m" for a in "xyz"}, **{f"v{a}": "m/s" for a in "xyz"},
+             **{f"sp_ctrltarget_{a}": "m" for a in "xyz"},
+             **{f"est_stateEstimate_{a}": "m" for a in "xyz"},
+             **{f"est_stateEstimate_v{a}": "m/s" for a in "xyz"},
+             "pwr_pm_vbat": "V", "qw": "", "qx": "", "qy": "", "qz": ""}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,10 +65,8 @@ def _channel(name, unit, t) -> Channel:
     step = np.diff(t)
     if step.size == 0:
         return Channel(name, unit, int(t.size), 0.0, 0, 0.0)
-    median = float(np.median(step))
-    rate = (t.size - 1) / (t[-1] - t[0]) if t[-1] > t[0] else 0.0
-    return Channel(name, unit, int(t.size), float(rate),
-                   int(np.sum(step > GAP_FACTOR * median)), float(step.max()))
+    return Channel(name, unit, int(t.size), rate_hz(t),
+                   int(np.sum(step > GAP_FACTOR * float(np.median(step)))), float(step.max()))
 
 
 def guess_format(path: str) -> str:
@@ -102,13 +107,15 @@ def _csv(path):
         with open(path, newline="") as f:
             reader = csv.reader(f)
             header = next(reader, None) or []
-            times = [float(row[header.index("t")]) for row in reader if row]
+            if "t" not in header:
+                raise DcjaxError(f"log {path!r} has no column 't': not a NanoBench CSV")
+            k = header.index("t")
+            times = [float(row[k]) for row in reader if row]
     except (OSError, ValueError) as exc:
         raise DcjaxError(f"log {path!r} cannot be read as a NanoBench CSV: {exc}") from exc
-    if "t" not in header:
-        raise DcjaxError(f"log {path!r} has no column 't': not a NanoBench CSV")
-    units = lambda c: next((u for p, u in CSV_UNITS.items() if c.startswith(p)), "")  # noqa: E731
-    channels = [_channel(c, units(c), times) for c in header if c != "t"]
+    timing = _channel("", "", times)            # every column shares the time column's samples
+    channels = [dataclasses.replace(timing, name=c, unit=CSV_UNITS.get(c, ""))
+                for c in header if c != "t"]
     return (times[-1] - times[0]) if len(times) > 1 else 0.0, channels
 
 
@@ -119,19 +126,15 @@ def _ulog(path):
     return duration, [_channel(name, "", t) for name, (t, _) in sorted(topics.items())]
 
 
-# What identification needs, per format: (what, channel names that carry it).
+# What identification needs, by FlightLog key in words (CHANNEL_WORDS); the channels that
+# carry each come from the readers' own maps, so a format's names are written in one place.
 NEEDS = {
-    "crazyflie_usd": {"gyro": ("gyro.x",), "accelerometer": ("acc.z",),
-                      "motor commands": ("motor.m1",), "battery voltage": ("pm.vbat",),
-                      "position": ("stateEstimate.x",), "attitude": ("stateEstimate.qw",)},
-    "nanobench": {"gyro": ("imu_gyro_x",), "accelerometer": ("imu_acc_z",),
-                  "motor commands": ("motor_motor_m1",), "battery voltage": ("pwr_pm_vbat",),
-                  "position": ("px",), "attitude": ("qw",)},
-    "px4_ulog": {"gyro": ("vehicle_angular_velocity", "sensor_combined"),
-                 "accelerometer": ("vehicle_acceleration", "sensor_combined"),
-                 "motor commands": ("actuator_motors", "actuator_outputs"),
-                 "battery voltage": ("battery_status",),
-                 "position": ("vehicle_local_position",), "attitude": ("vehicle_attitude",)},
+    "crazyflie_usd": {CHANNEL_WORDS[k]: names[-1:] if k == "acc" else names[:1]
+                      for k, names in USD_DEFAULTS.items()},
+    "nanobench": {CHANNEL_WORDS[k]: NANOBENCH[k][-1:] if k == "acc" else NANOBENCH[k][:1]
+                  for k in CHANNEL_WORDS},
+    "px4_ulog": {CHANNEL_WORDS[k]: tuple(t for t, _ in topics)
+                 for k, topics in ULOG_TOPICS.items()},
 }
 
 
@@ -149,7 +152,7 @@ def identify_use(fmt: str, channels) -> tuple:
         out.append(f"identify cannot run: no {', no '.join(missing)}")
     else:
         slow = [f"{w} {have[w].name} at {have[w].rate_hz:.3g} Hz" for w in core
-                if have[w].rate_hz < MIN_IDENTIFY_HZ]
+                if too_slow(have[w].rate_hz)]
         if slow:
             out.append(f"identify refuses it: {'; '.join(slow)}, below {MIN_IDENTIFY_HZ:g} Hz"
                        + (" (log with the system-identification bit of SDLOG_PROFILE)"

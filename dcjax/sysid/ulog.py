@@ -13,6 +13,21 @@ import numpy as np
 from dcjax.errors import DcjaxError
 
 INSTALL = "reading PX4 ULog files needs pyulog: pip install -e '.[logs]'"
+# The topics each input is read from, preferred first, and the field holding it.
+TOPICS = {
+    "gyro": (("vehicle_angular_velocity", "xyz"), ("sensor_combined", "gyro_rad")),
+    "acc": (("vehicle_acceleration", "xyz"), ("sensor_combined", "accelerometer_m_s2")),
+    "motors": (("actuator_motors", "control"), ("actuator_outputs", "output")),
+    "vbat": (("battery_status", "voltage_v"),),
+    "quat": (("vehicle_attitude", "q"),),
+    "pos": (("vehicle_local_position", "x"),),
+}
+
+
+def source(topics: dict, key: str):
+    """(topic, field) of the first of TOPICS[key] this log has, or None."""
+    return next(((t, f) for t, f in TOPICS[key] if t in topics
+                 and any(k == f or k.startswith(f + "[") for k in topics[t][1])), None)
 
 
 def read_ulog(path: str) -> tuple[float, dict]:

@@ -187,7 +187,7 @@ def test_identify_fits_a_log_of_imu_and_motors_alone_and_says_what_it_lacks(tmp_
     notes = " ".join(result["notes"])
     assert "crazyflie_usd_log10_excerpt has no battery voltage and no attitude and no " \
            "position" in notes and "without voltage compensation" in notes
-    with pytest.raises(DcjaxError, match="flapping_moment cannot be fitted .* no battery "
-                                         "voltage and no attitude and no position"):
+    with pytest.raises(DcjaxError, match="flapping_moment cannot be fitted .* the log has no "
+                                         "attitude and no position; drop flapping_moment"):
         identify(parse_identify({**spec.raw, "free": ["mixer_delay", "flapping_moment"]}),
                  None, progress=False)
