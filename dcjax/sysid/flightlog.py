@@ -237,11 +237,29 @@ def load_log(path: str, fmt: str = "nanobench", columns: dict | None = None,
                      pos=data["pos"], flight=flight)
 
 
-def _flight_of(path, motors, names, posed: bool) -> tuple:
+# A pose-less log's flight bridges all-motors-off gaps up to this long (s): an excitation cuts
+# the motors in flight for 0.06-0.25 s (the micro-SD logs), while a vehicle with its motors off
+# for 0.5 s would fall g t²/2 = 1.2 m, so a longer gap is a landing.
+MAX_CUT_S = 0.5
+
+
+def bridged(mask, t, gap: float):
+    """mask with its runs of False shorter than `gap` seconds between two True runs set True."""
+    out = np.array(mask, bool)
+    edges = np.flatnonzero(np.diff(np.r_[1, out.astype(int), 1]))
+    for r0, r1 in edges.reshape(-1, 2):          # each run of False, [r0, r1)
+        if r0 > 0 and r1 < out.size and t[r1] - t[r0 - 1] <= gap:
+            out[r0:r1] = True
+    return out
+
+
+def _flight_of(path, motors, names, t, posed: bool) -> tuple:
     """The flight segment: the longest run with every motor commanded, as for CSV logs, when
     the log has a pose to gate the airborne part on; without one, the longest run with any
-    motor commanded, since an excitation manoeuvre drives single motors to zero in flight."""
-    on = np.all(motors > 0, axis=1) if posed else np.any(motors > 0, axis=1)
+    motor commanded, bridging motor cuts under MAX_CUT_S (an excitation manoeuvre drives single
+    motors, or all of them, to zero in flight)."""
+    on = np.all(motors > 0, axis=1) if posed else bridged(np.any(motors > 0, axis=1), t,
+                                                          MAX_CUT_S)
     flight = longest_run(on)
     if flight[1] - flight[0] < 2:
         raise DcjaxError(f"flight log {path!r} has no flight segment: no two consecutive rows "
@@ -305,7 +323,7 @@ def _usd_log(path, columns, start, stop) -> FlightLog:
     return FlightLog(path=path, t=t - t[0], gyro_b=data["gyro"], acc_b=data["acc"],
                      motors=data["motors"], vbat=data["vbat"], quat=data["quat"],
                      pos=data["pos"], flight=_flight_of(path, data["motors"], names["motors"],
-                                                        posed=data["pos"] is not None))
+                                                        t, posed=data["pos"] is not None))
 
 
 def _ulog_log(path, start, stop) -> FlightLog:
@@ -351,5 +369,5 @@ def _ulog_log(path, start, stop) -> FlightLog:
     pos = None if pos is None else pos * flip
     motors = src["motors"][0]
     return FlightLog(path=path, t=t - t[0], gyro_b=gyro_b, acc_b=acc_b, motors=cmd, vbat=vbat,
-                     quat=quat, pos=pos, flight=_flight_of(path, cmd, (motors,) * 4,
+                     quat=quat, pos=pos, flight=_flight_of(path, cmd, (motors,) * 4, t,
                                                            posed=pos is not None))

@@ -107,6 +107,24 @@ def test_without_a_pose_a_motor_at_zero_in_flight_does_not_end_the_flight(tmp_pa
     assert np.sum(log.motors[:, 0] == 0) == 10 and log.flight == (0, 3000)
 
 
+@pytest.mark.parametrize("rows, flight", [
+    (range(1000, 1200), (0, 3000)),        # a 0.2 s cut of all four motors: still in flight
+    (range(1000, 1600), (1600, 3000)),     # 0.6 s: a landing, the longer side is the flight
+])
+def test_without_a_pose_a_short_cut_of_every_motor_is_bridged_a_long_one_is_not(tmp_path, rows,
+                                                                                 flight):
+    data = bytearray(open(USD, "rb").read()[:-4])
+    m1 = HEADER_BYTES + 2 + 8 + 6 * 4
+    for k in rows:
+        for j in range(4):
+            struct.pack_into("<I", data, m1 + 4 * j + k * RECORD.size, 0)
+    path = tmp_path / "cut"
+    path.write_bytes(_with_crc(bytes(data)))
+    log = load_log(str(path), "crazyflie_usd")
+    assert np.all(log.motors[list(rows)] == 0)
+    assert log.flight == flight
+
+
 def test_an_unknown_variable_in_the_map_is_refused_with_what_the_log_has():
     with pytest.raises(DcjaxError, match=r"no variable\(s\) \['pm.vbatt'\] for vbat; it logs "
                                          r"\['acc.x'"):
