@@ -229,15 +229,18 @@ def fit_record(spec: IdentifySpec, fit: Fit) -> dict:
     """identify.json's body: estimates, spread, per-log records, scores, the model's settings."""
     entries = list(spec.train) + list(spec.test)
     n_logs = len(entries)
+    inertia = np.asarray(unpack(spec, jnp.asarray(fit.theta), fit.scale0)[0].inertia)
     per_log = []
     for i, e in enumerate(entries):
         one = jax.tree.map(lambda x: np.asarray(x)[i:i + 1], fit.data)
         per_log.append({"log": e.label, "path": e.path,
                         "set": "train" if i < fit.n_train else "test",
                         "windows": int(fit.windows[i].start.shape[0]),
+                        "command_shift_s": float(fit.windows[i].command_shift),
                         "estimates": estimates(spec, fit.per_theta[i], fit.scales[i]),
                         "nrmse": fit.scores.per_log_nrmse[i], "rmse": fit.scores.per_log_rmse[i],
-                        "hold_nrmse": hold_nrmse(one, fit.norms[i])})
+                        "hold_nrmse": hold_nrmse(one, fit.norms[i]),
+                        "bias": bias_record(fit.scores.bias[i], inertia)})
     train_est = [p["estimates"] for p in per_log if p["set"] == "train"]
     w = spec.windows
     return {
@@ -249,6 +252,7 @@ def fit_record(spec: IdentifySpec, fit: Fit) -> dict:
         "per_log": per_log,
         "train_nrmse": fit.scores.train_nrmse,
         "test_nrmse": fit.scores.test_nrmse,
+        "test_nrmse_train_bias": fit.scores.test_nrmse_train_bias,
         "train_rmse": fit.scores.train_rmse,
         "test_rmse": fit.scores.test_rmse,
         "rmse_units": RMSE_UNITS,
@@ -258,7 +262,7 @@ def fit_record(spec: IdentifySpec, fit: Fit) -> dict:
         "loss": {"grid_best": float(np.min(fit.surface)), "final": fit.final_loss},
         "model": {"window_s": w.window, "stride_s": w.stride, "dt_s": w.dt,
                   "command_hold_s": w.command_hold,
-                  "command_shift_s": shooting.command_shift(w), "loss": spec.loss,
+                  "loss": spec.loss,
                   "command_map": spec.command_map,
                   "command_map_source": shooting.COMMAND_MAPS[spec.command_map]["source"],
                   "vbat_ref_V": spec.cmap.vbat_ref, "motor_order": list(spec.motor_order),
@@ -270,6 +274,14 @@ def fit_record(spec: IdentifySpec, fit: Fit) -> dict:
         "notes": [],
         "seconds": None,
     }
+
+
+def bias_record(beta, inertia) -> dict:
+    """A log's profiled bias β (rad/s², body x, y, z) and the body torque J·β (N·m) that would
+    hold it (J: the fitted plant's principal inertia)."""
+    beta = np.asarray(beta, np.float64)
+    return {"angular_acceleration_rad_s2": [float(b) for b in beta],
+            "torque_Nm": [float(b) for b in np.asarray(inertia) * beta]}
 
 
 def write_outputs(spec: IdentifySpec, fit: Fit, result: dict, plant, out_dir: str) -> None:
@@ -291,9 +303,15 @@ def write_outputs(spec: IdentifySpec, fit: Fit, result: dict, plant, out_dir: st
     vehicle, scale, moment = unpack(spec, jnp.asarray(fit.theta), fit.scale0)
     gyro, acc = shooting.predict(vehicle, scale, spec.cmap, one, spec.windows,
                                  fit.steps_per_window, moment)
+    gyro = shooting.with_bias(gyro, jnp.asarray(fit.scores.bias[shown]), one)   # as scored
     plot_fit(jax.tree.map(np.asarray, one), np.asarray(gyro), np.asarray(acc),
              entries[shown].label, "test" if shown else "train",
-             os.path.join(out_dir, "fit_test.png"))
+             os.path.join(out_dir, "fit_test.png"), spec.windows.dt)
+
+
+def _ms_range(seconds: list) -> str:
+    low, high = min(seconds) * 1e3, max(seconds) * 1e3
+    return f"{low:g} ms" if low == high else f"{low:g}-{high:g} ms"
 
 
 def run_notes(spec: IdentifySpec, result: dict) -> list[str]:
@@ -301,11 +319,12 @@ def run_notes(spec: IdentifySpec, result: dict) -> list[str]:
     the model settings it ran with, how far the per-log estimates spread, whether the dead time
     and the motor lag traded against each other across logs, and a refused plant."""
     w, model = spec.windows, result["model"]
+    shifts = [p["command_shift_s"] for p in result["per_log"]]
     notes = [
         f"Fitted in {w.window * 1e3:g} ms windows re-initialised from the measured rates, "
         f"predicted in {w.dt * 1e3:g} ms steps; logged commands held {w.command_hold * 1e3:g} "
-        f"ms and moved {model['command_shift_s'] * 1e3:g} ms later so that mixer_delay does "
-        "not absorb the hold.",
+        f"ms (or one sample interval, if shorter) and moved {_ms_range(shifts)} later so that "
+        "mixer_delay does not absorb the hold (per_log[].command_shift_s).",
         (f"IMU filters modelled (gyro {w.gyro_lowpass_hz:g} Hz, accelerometer "
          f"{w.acc_lowpass_hz:g} Hz: {model['gyro_filter_delay_s'] * 1e3:.1f} and "
          f"{model['acc_filter_delay_s'] * 1e3:.1f} ms group delay), so mixer_delay is the "
@@ -313,8 +332,10 @@ def run_notes(spec: IdentifySpec, result: dict) -> list[str]:
          if w.gyro_lowpass_hz or w.acc_lowpass_hz else
          "No IMU filter modelled (model.gyro_lowpass_hz, acc_lowpass_hz): any filter delay "
          "of the flight controller's logged IMU is fitted as part of mixer_delay."),
-        "A constant angular-acceleration bias per log and axis is profiled out of the loss "
-        "(not reported as a parameter).",
+        "A constant angular-acceleration bias β per log and axis is profiled out of the loss "
+        "(per_log[].bias, with the body torque that holds it); it is fitted on every log the "
+        "loss scores, test logs included, so test_nrmse has three fitted numbers per test log "
+        "and test_nrmse_train_bias scores the test logs with the training logs' mean β.",
     ]
     per = [p["estimates"] for p in result["per_log"] if p["set"] == "train"]
     if len(per) > 1 and "mixer_delay" in spec.free and "motor_gain" in spec.free:
@@ -354,9 +375,11 @@ def evaluate(spec: IdentifySpec, plant_path: str, out_dir: str | None,
     scores = score_logs(sums_fn, theta, data, scale, n_train)
     entries = list(spec.train) + list(spec.test)
     per_log = [{"log": e.label, "path": e.path, "set": "train" if i < n_train else "test",
-                "nrmse": scores.per_log_nrmse[i], "rmse": scores.per_log_rmse[i]}
+                "nrmse": scores.per_log_nrmse[i], "rmse": scores.per_log_rmse[i],
+                "bias": bias_record(scores.bias[i], plant.inertia)}
                for i, e in enumerate(entries)]
     sets = {"train_nrmse": scores.train_nrmse, "test_nrmse": scores.test_nrmse,
+            "test_nrmse_train_bias": scores.test_nrmse_train_bias,
             "train_rmse": scores.train_rmse, "test_rmse": scores.test_rmse,
             "rmse_units": RMSE_UNITS}
     result = {"provenance": provenance(spec.raw, "identify --evaluate"), "plant": plant_path,

@@ -8,28 +8,33 @@ from dcjax.commands.outputs import pyplot
 from dcjax.sysid.shooting import CHANNELS
 
 
-def plot_fit(data, gyro, acc, label: str, set_name: str, out_file: str, seconds: float = 4.0):
-    """Measured against predicted body rates and specific force over the first `seconds` of
-    windows: each window is drawn from its (measured) start, so the jumps are re-initialisations."""
+def plot_fit(data, gyro, acc, label: str, set_name: str, out_file: str, dt: float,
+             seconds: float = 4.0):
+    """Measured against predicted body rates (with the log's profiled bias, as the loss scores
+    them) and specific force over the first `seconds` of windows: each window is drawn from its
+    (measured) start, so the jumps are re-initialisations. Padded windows are not drawn."""
     plt = pyplot()
     fig, axes = plt.subplots(4, 1, figsize=(10, 8), sharex=True)
-    t_start = np.asarray(data.start) * 1e-3
-    t0 = t_start[0]
-    shown = t_start < t0 + seconds
+    t_start = np.asarray(data.start) * dt
+    real = np.asarray(data.mask).sum(axis=1) > 0
+    t0 = t_start[real][0]
+    shown = real & (t_start < t0 + seconds)
     measured = [data.gyro[..., 0], data.gyro[..., 1], data.gyro[..., 2], data.acc_z]
     predicted = [gyro[..., 0], gyro[..., 1], gyro[..., 2], acc]
     units = ["rad/s", "rad/s", "rad/s", "m/s²"]
     for ax, name, meas, pred, unit in zip(axes, CHANNELS, measured, predicted, units):
+        first = np.nonzero(shown)[0][0]
         for w in np.nonzero(shown)[0]:
             n = int(np.asarray(data.mask[w]).sum()) + 1
             t = t_start[w] - t0 + np.asarray(data.time[w, :n])
-            ax.plot(t, meas[w, :n], color="0.3", lw=1.0, label="measured" if w == 0 else None)
-            ax.plot(t, pred[w, :n], color="C1", lw=1.2, label="predicted" if w == 0 else None)
+            ax.plot(t, meas[w, :n], color="0.3", lw=1.0, label="measured" if w == first else None)
+            ax.plot(t, pred[w, :n], color="C1", lw=1.2,
+                    label="predicted (with the log's bias β·t)" if w == first else None)
         ax.set_ylabel(f"{name} ({unit})")
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right")
     axes[0].set_title(f"{label} ({set_name} log): model vs log, re-initialised every window")
-    axes[-1].set_xlabel("time in the airborne segment (s)")
+    axes[-1].set_xlabel("time from the first window (s)")
     fig.tight_layout()
     fig.savefig(out_file, dpi=120)
     plt.close(fig)

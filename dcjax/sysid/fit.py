@@ -217,10 +217,16 @@ def make_programs(spec: IdentifySpec, steps_per_window: int):
     loss(θ, data, norm, scale0): mean over the 4 channels of Σ r²/(n·var) (NRMSE²).
     fit(θ0, data, norm, scale0): Adam for spec.steps iterations → (θ, loss per iteration).
     """
-    def sums(theta, data, scale0):
+    def sums(theta, data, scale0, beta=None):
+        """Per log (sq, n, β); beta (L, 3): each log's bias given instead of profiled."""
         vehicle, scale, moment = unpack(spec, theta, scale0)
-        return jax.vmap(lambda d: shooting.residual_sums(vehicle, scale, spec.cmap, d, spec.windows,
-                                                      steps_per_window, moment))(data)
+
+        def one(d, b):
+            return shooting.residual_sums(vehicle, scale, spec.cmap, d, spec.windows,
+                                          steps_per_window, moment, b)
+        if beta is None:
+            return jax.vmap(lambda d: one(d, None))(data)
+        return jax.vmap(one)(data, beta)
 
     def loss(theta, data, norm, scale0):
         sq, n, _ = sums(theta, data, scale0)
@@ -262,7 +268,11 @@ RMSE_UNITS = {"gyro_x": "rad/s", "gyro_y": "rad/s", "gyro_z": "rad/s", "acc_z": 
 @dataclasses.dataclass(frozen=True)
 class Scores:
     """NRMSE (each set normalised by its own variance) and RMSE (SI units, RMSE_UNITS) per
-    channel: per log (lists), over the train logs and over the test logs (None without any)."""
+    channel: per log (lists), over the train logs and over the test logs (None without any).
+
+    bias: (L, 3) each log's profiled angular-acceleration bias β, rad/s². The loss fits β on
+    every log it scores, test logs included (three numbers per test log), so
+    test_nrmse_train_bias scores the test logs with the training logs' mean β instead."""
 
     per_log_nrmse: list
     train_nrmse: dict
@@ -270,24 +280,33 @@ class Scores:
     per_log_rmse: list
     train_rmse: dict
     test_rmse: dict | None
+    bias: np.ndarray
+    test_nrmse_train_bias: dict | None
 
 
 def score_logs(sums_fn, theta, data_all: shooting.LogWindows, scale0, n_train: int) -> Scores:
     """The `Scores` at θ of every stacked log and of the train and test sets, from one
-    evaluation of all logs. The RMSE says what the NRMSE's normaliser hides: a set whose
-    flights move less on an axis has a larger NRMSE for the same error."""
-    sq, n, _ = (np.asarray(x) for x in sums_fn(jnp.asarray(theta), data_all, scale0))
+    evaluation of all logs (two with test logs). The RMSE says what the NRMSE's normaliser
+    hides: a set whose flights move less on an axis has a larger NRMSE for the same error."""
+    sq, n, bias = (np.asarray(x) for x in sums_fn(jnp.asarray(theta), data_all, scale0))
     host = jax.tree.map(np.asarray, data_all)
     norm_of = lambda idx: logs_and_norm(host, idx)[1]  # noqa: E731
     rmse_of = lambda idx: _nrmse_of(sq, n, idx, np.ones(len(shooting.CHANNELS)))  # noqa: E731
     n_logs = sq.shape[0]
     train = list(range(n_train))
     test = list(range(n_train, n_logs))
+    carried = None
+    if test:
+        mean_bias = np.tile(bias[:n_train].mean(axis=0), (n_logs, 1))
+        sq_carried = np.asarray(sums_fn(jnp.asarray(theta), data_all, scale0,
+                                        jnp.asarray(mean_bias))[0])
+        carried = _nrmse_of(sq_carried, n, test, norm_of(test))
     return Scores(per_log_nrmse=[_nrmse_of(sq, n, [i], norm_of([i])) for i in range(n_logs)],
                   train_nrmse=_nrmse_of(sq, n, train, norm_of(train)),
                   test_nrmse=_nrmse_of(sq, n, test, norm_of(test)) if test else None,
                   per_log_rmse=[rmse_of([i]) for i in range(n_logs)],
-                  train_rmse=rmse_of(train), test_rmse=rmse_of(test) if test else None)
+                  train_rmse=rmse_of(train), test_rmse=rmse_of(test) if test else None,
+                  bias=bias, test_nrmse_train_bias=carried)
 
 
 def logs_and_norm(data_all: shooting.LogWindows, idx):

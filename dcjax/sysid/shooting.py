@@ -215,6 +215,7 @@ class LogWindows:
             delay later (P = 1 and omega_hist = omega0 without a gyro filter).
         gyro: (W, S, 3) and acc_z: (W, S) the measurements at each sample.
         mask: (W, S) 1 for a real sample after the start, else 0.
+        command_shift: () s the commands were moved later (`command_shift`).
     """
 
     command: np.ndarray
@@ -229,6 +230,7 @@ class LogWindows:
     gyro: np.ndarray
     acc_z: np.ndarray
     mask: np.ndarray
+    command_shift: np.ndarray
 
 
 jax.tree_util.register_dataclass(
@@ -258,15 +260,19 @@ class WindowSpec:
         return lowpass_taps(self.acc_lowpass_hz, self.dt)
 
 
-def command_shift(spec: WindowSpec) -> float:
+def command_shift(spec: WindowSpec, sample_interval: float = float("inf")) -> float:
     """How far (s) the logged commands are moved later on the physics grid.
 
     A logged sample is the command the mixer holds for `command_hold` (1/mixer_hz) from its
-    time stamp, so its value is centred half a hold after it; on the grid it is held for one dt,
-    centred dt/2 after. Without the shift the model's command leads by (hold − dt)/2 (0.5 ms for
-    the Crazyflie's 500 Hz mixer on a 1 ms grid) and the fitted Δ_η absorbs it: measured on
-    synthetic logs, +0.35 to +1.03 ms of bias at the plants with Δ_η > 0 (docs/model.md §8)."""
-    return max(0.5 * (spec.command_hold - spec.dt), 0.0)
+    time stamp, or until the next sample when the log is faster than the mixer (a 1 kHz log of
+    a 500 Hz mixer records each held command twice), so its value is centred half that hold
+    after it; on the grid it is held for one dt, centred dt/2 after. Without the shift the
+    model's command leads by (hold − dt)/2 (0.5 ms for a 100 Hz log of the Crazyflie's 500 Hz
+    mixer on a 1 ms grid) and the fitted Δ_η absorbs it: measured on synthetic logs, +0.35 to
+    +1.03 ms of bias at 100 Hz, and −0.4 to −0.7 ms at 1 kHz had the shift ignored the
+    sample interval (docs/model.md §8)."""
+    held = min(spec.command_hold, sample_interval)
+    return max(0.5 * (held - spec.dt), 0.0)
 
 
 def airborne_rows(log: FlightLog, spec: WindowSpec) -> tuple[int, int]:
@@ -301,7 +307,8 @@ def cut_windows(log: FlightLog, spec: WindowSpec, motor_order,
     k = int(np.floor((log.t[b - 1] - t0) / spec.dt)) + 1
     grid = t0 + spec.dt * np.arange(k)
     order = [i - 1 for i in motor_order]
-    shifted = grid - command_shift(spec)
+    shift = command_shift(spec, float(np.median(np.diff(log.t))))
+    shifted = grid - shift
     command = np.stack([np.interp(shifted, log.t, log.motors[:, j]) for j in order], axis=-1)
     vbat = (np.full(grid.shape, vbat_ref) if log.vbat is None
             else np.interp(grid, log.t, log.vbat))
@@ -347,7 +354,7 @@ def cut_windows(log: FlightLog, spec: WindowSpec, motor_order,
     return LogWindows(command=command, vbat=vbat, start=start, offset=offset, time=time,
                       omega0=log.gyro_b[starts], quat0=quat0, vel_b0=vel_b0,
                       omega_hist=omega_hist,
-                      gyro=gyro, acc_z=acc_z, mask=mask)
+                      gyro=gyro, acc_z=acc_z, mask=mask, command_shift=np.asarray(shift))
 
 
 def window_steps(windows: LogWindows) -> int:
@@ -378,7 +385,7 @@ def stack_windows(items: list[LogWindows]) -> LogWindows:
             vel_b0=pad(w.vel_b0, (n_w, 3)),
             omega_hist=pad(w.omega_hist, (n_w,) + w.omega_hist.shape[1:]),
             gyro=pad(w.gyro, (n_w, n_s, 3)), acc_z=pad(w.acc_z, (n_w, n_s)),
-            mask=pad(w.mask, (n_w, n_s))))
+            mask=pad(w.mask, (n_w, n_s)), command_shift=w.command_shift))
     return jax.tree.map(lambda *xs: np.stack(xs), *out)
 
 
@@ -417,20 +424,35 @@ def predict(vehicle: Vehicle, thrust_scale, cmap: CommandMap, data: LogWindows,
     return gyro, acc_grid[sample_ticks]
 
 
+def profiled_bias(gyro, data: LogWindows):
+    """The constant angular-acceleration bias β (3,) rad/s² that best explains a log's rate
+    residuals when β·t (t from each window's start) is added to predicted rates `gyro`
+    (W, S, 3): the least-squares value Σ r·t / Σ t² over the masked samples."""
+    m = data.mask
+    t = data.time
+    r = data.gyro - gyro
+    return jnp.sum(m[..., None] * r * t[..., None], axis=(0, 1)) / jnp.maximum(
+        jnp.sum(m * t * t), 1e-12)
+
+
+def with_bias(gyro, beta, data: LogWindows):
+    """Predicted rates with the bias β·t added: what the loss compares with the gyro."""
+    return gyro + beta * data.time[..., None]
+
+
 def residual_sums(vehicle: Vehicle, thrust_scale, cmap: CommandMap, data: LogWindows,
-                  spec: WindowSpec, steps: int, flapping_moment=0.0):
+                  spec: WindowSpec, steps: int, flapping_moment=0.0, beta=None):
     """Per channel (gyro x, y, z, acc z): the sum of squared residuals over the log's masked
-    samples, after profiling out a constant angular-acceleration bias per axis; and the count.
+    samples, after profiling out a constant angular-acceleration bias per axis; the count; and
+    the bias.
 
     The bias β (rad/s², per axis) adds β·t to a window's rates (t from its start); its
-    least-squares value is Σ r·t / Σ t², computed here, so it is never a free parameter."""
+    least-squares value (`profiled_bias`) is computed here, so it is never a free parameter.
+    beta (3,): use this bias instead (e.g. one carried over from other logs)."""
     gyro, acc_z = predict(vehicle, thrust_scale, cmap, data, spec, steps, flapping_moment)
     m = data.mask
-    r = data.gyro - gyro
-    t = data.time
-    beta = jnp.sum(m[..., None] * r * t[..., None], axis=(0, 1)) / jnp.maximum(
-        jnp.sum(m * t * t), 1e-12)
-    r = r - beta * t[..., None]
+    beta = profiled_bias(gyro, data) if beta is None else beta
+    r = data.gyro - with_bias(gyro, beta, data)
     sq_gyro = jnp.sum(m[..., None] * r * r, axis=(0, 1))
     sq_acc = jnp.sum(m * (data.acc_z - acc_z) ** 2)
     return jnp.concatenate([sq_gyro, sq_acc[None]]), jnp.sum(m), beta

@@ -12,6 +12,8 @@ one.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -140,3 +142,24 @@ def synthetic_log(vehicle: Vehicle, *, thrust_scale: float, seed: int = 0,
                      quat=np.concatenate([quat_ground, tr.quat[idx]]),
                      pos=np.concatenate([pos_ground, tr.pos[idx]]),
                      flight=(g, g + n))
+
+
+# the micro-SD deck's noise, measured on the shared 1 kHz logs (std of the second difference
+# / √6, upper end over logs and axes: gyro 0.002-0.016 rad/s, acc 0.012-0.034 m/s²)
+MICRO_SD_GYRO_NOISE, MICRO_SD_ACC_NOISE = 0.01, 0.03
+
+
+def micro_sd_log(vehicle: Vehicle, *, thrust_scale: float, seed: int = 0,
+                 duration: float = 12.0, path: str = "synthetic") -> FlightLog:
+    """A `synthetic_log` as the Crazyflie micro-SD deck logs it: 1 kHz, gyro and accelerometer
+    through the firmware's 80 / 30 Hz low-pass filters with the deck's noise, whole PWM counts,
+    and IMU and motors only (no pose, attitude or battery voltage; the battery held at the
+    reference voltage, as the identification then reads it). Only the flight is kept."""
+    log = synthetic_log(vehicle, thrust_scale=thrust_scale, seed=seed, duration=duration,
+                        rate_hz=1000.0, jitter=0.0, gyro_noise=MICRO_SD_GYRO_NOISE,
+                        acc_noise=MICRO_SD_ACC_NOISE, gyro_lowpass_hz=80.0, acc_lowpass_hz=30.0,
+                        vbat=(DEFAULT_VBAT_REF, DEFAULT_VBAT_REF), path=path)
+    a, b = log.flight
+    flown = {k: getattr(log, k)[a:b] for k in ("gyro_b", "acc_b", "motors")}
+    return dataclasses.replace(log, t=log.t[a:b] - log.t[a], **flown, vbat=None, quat=None,
+                               pos=None, flight=(0, b - a))

@@ -101,6 +101,14 @@ def test_cli_identify_then_evaluate_on_the_shipped_excerpts(tmp_path):
                                         "thrust_scale", "flapping_moment"}
     assert [p["set"] for p in result["per_log"]] == ["train", "test"]
     assert set(result["test_nrmse"]) == set(shooting.CHANNELS)
+    # each log's profiled bias, and its torque J·β (the inertia is not free here: the base's)
+    inertia = np.asarray(load_identify(str(cfg)).vehicle.inertia)
+    for p in result["per_log"]:
+        beta = np.array(p["bias"]["angular_acceleration_rad_s2"])
+        np.testing.assert_allclose(p["bias"]["torque_Nm"], inertia * beta, rtol=1e-12)
+        assert p["command_shift_s"] == pytest.approx(0.5e-3)      # 100 Hz logs, 500 Hz mixer
+    assert set(result["test_nrmse_train_bias"]) == set(shooting.CHANNELS)
+    assert result["test_nrmse_train_bias"] != result["test_nrmse"]
     # the RMSE in SI units is the NRMSE times the set's own standard deviation
     spec = load_identify(str(cfg))
     std = np.sqrt(channel_variance(shooting.stack_windows(read_logs(spec, spec.train))))

@@ -25,7 +25,12 @@ from dcjax.sysid.fit import (
     make_programs,
     theta_at,
 )
-from dcjax.sysid.synthetic import band_limited_noise, firmware_lowpass, synthetic_log
+from dcjax.sysid.synthetic import (
+    band_limited_noise,
+    firmware_lowpass,
+    micro_sd_log,
+    synthetic_log,
+)
 
 DATA = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data")
 EXCERPTS = [os.path.join(DATA, "nanobench_B2_circle_fast_rep1_excerpt.csv"),
@@ -169,6 +174,54 @@ def test_identify_recovers_the_dead_time_motor_lag_and_thrust_scale(recovered):
         assert abs(est["mixer_delay"] - delay) < 1e-3, (delay, tau, est)
         assert abs(est["motor_time_constant"] / tau - 1.0) < 0.10, (delay, tau, est)
         assert abs(est["thrust_scale"] / 0.7 - 1.0) < 0.03, (delay, tau, est)
+
+
+def test_identify_recovers_the_split_from_1khz_micro_sd_logs():
+    """Logs as the micro-SD deck writes them (1 kHz, the firmware's IMU filters and the deck's
+    noise, IMU and motors only) of two plants, one near the real logs' estimate: Δ_η within
+    0.3 ms and 1/λ_η within 5 % (benchmarks/identify_1khz.py, six plants: 0.16 ms and 3.0 %).
+    A command shift that ignored the 1 kHz sample interval put Δ_η 0.4-0.7 ms low."""
+    truths = [(0.003, 0.075), (0.012, 0.040)]
+    logs = [micro_sd_log(crazyflie(jnp.float64, mixer_delay=d, motor_gain=1.0 / tau),
+                         thrust_scale=0.7, seed=10 + i, duration=8.0, path=f"usd_{i}")
+            for i, (d, tau) in enumerate(truths)]
+    assert logs[0].pos is None and logs[0].vbat is None
+    assert abs(np.median(np.diff(logs[0].t)) - 1e-3) < 1e-9
+    spec = _spec(["usd"], free=["mixer_delay", "motor_gain", "thrust_scale"], skip=0.0,
+                 gyro_lowpass_hz=80.0, acc_lowpass_hz=30.0)
+    for (delay, tau), est in zip(truths, identify_each(spec, logs)):
+        assert abs(est["mixer_delay"] - delay) < 3e-4, (delay, tau, est)
+        assert abs(est["motor_time_constant"] / tau - 1.0) < 0.05, (delay, tau, est)
+
+
+def test_the_command_shift_is_half_the_shorter_of_the_hold_and_the_sample_interval():
+    spec = shooting.WindowSpec(dt=1e-3, command_hold=2e-3)
+    assert shooting.command_shift(spec, 0.01) == pytest.approx(0.5e-3)     # a 100 Hz log
+    assert shooting.command_shift(spec, 0.989e-3) == 0.0                   # a 1 kHz log
+    assert shooting.command_shift(spec) == pytest.approx(0.5e-3)
+
+
+def test_the_profiled_bias_is_the_slope_added_to_the_measured_rates(synthetic_logs):
+    """Adding β·t to every window's measured rates moves the profiled bias by exactly β, and the
+    residual sums do not change (the loss cannot see a constant angular acceleration); a bias
+    given instead of profiled does change them."""
+    spec = _spec(["a"])
+    win = shooting.cut_windows(synthetic_logs[4], spec.windows, spec.motor_order)
+    beta = np.array([4.0, -12.0, 1.5])
+    tilted = dataclasses.replace(win, gyro=win.gyro + beta * win.time[..., None])
+    v = crazyflie(jnp.float64, mixer_delay=0.010, motor_gain=20.0)
+    sums = jax.jit(shooting.residual_sums, static_argnums=(2, 4, 5))
+    args = (v, 0.7, spec.cmap)
+    sq0, _, b0 = sums(*args, jax.tree.map(jnp.asarray, win), spec.windows,
+                      shooting.window_steps(win))
+    sq1, _, b1 = sums(*args, jax.tree.map(jnp.asarray, tilted), spec.windows,
+                      shooting.window_steps(win))
+    np.testing.assert_allclose(np.asarray(b1) - np.asarray(b0), beta, rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(sq1), np.asarray(sq0), rtol=1e-8)
+    sq_given, _, b_given = sums(*args, jax.tree.map(jnp.asarray, tilted), spec.windows,
+                                shooting.window_steps(win), 0.0, jnp.asarray(b0))
+    assert np.allclose(np.asarray(b_given), np.asarray(b0))
+    assert np.all(np.asarray(sq_given)[:3] > 1.5 * np.asarray(sq0)[:3])
 
 
 def test_sensor_filter_taps_equal_the_firmware_recursion():
