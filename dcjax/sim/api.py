@@ -8,12 +8,18 @@ import numpy as np
 
 from dcjax.errors import DcjaxError
 from dcjax.model.controllers import Controller
+from dcjax.model.crazyflie_pid import CrazyfliePid
 from dcjax.model.trajectory import Trajectory, peak_thrust_to_weight
 from dcjax.model.vehicle import Vehicle
 from dcjax.sim import runner
 from dcjax.sim.clock import SimConfig, check_delays
 from dcjax.sim.closed_loop import Metrics, Trace
-from dcjax.sim.validation import validate_controller, validate_trajectory, validate_vehicle
+from dcjax.sim.validation import (
+    validate_controller,
+    validate_crazyflie_pid,
+    validate_trajectory,
+    validate_vehicle,
+)
 
 
 def check_feasible(vehicle: Vehicle, traj: Trajectory, config: SimConfig,
@@ -45,19 +51,23 @@ def batch_summary(metrics: Metrics) -> dict:
 def _validate(vehicle, ctrl, traj, config):
     if not isinstance(vehicle, Vehicle):
         raise DcjaxError(f"vehicle must be a dcjax.Vehicle, got {type(vehicle).__name__}")
-    if not isinstance(ctrl, Controller):
-        raise DcjaxError(f"controller must be a dcjax.Controller, got {type(ctrl).__name__}")
+    if not isinstance(ctrl, (Controller, CrazyfliePid)):
+        raise DcjaxError(f"controller must be a dcjax.Controller or dcjax.CrazyfliePid, got "
+                         f"{type(ctrl).__name__}")
     if not isinstance(traj, Trajectory):
         raise DcjaxError(f"trajectory must be a dcjax.Trajectory, got {type(traj).__name__}")
     if not isinstance(config, SimConfig):
         raise DcjaxError(f"config must be a dcjax.SimConfig, got {type(config).__name__}")
     validate_vehicle(vehicle)
-    validate_controller(ctrl)
+    if isinstance(ctrl, CrazyfliePid):
+        validate_crazyflie_pid(ctrl, vehicle.position_hz)
+    else:
+        validate_controller(ctrl)
     validate_trajectory(traj)
     check_delays(vehicle, config)          # also refuses loop rates that are not whole ticks
 
 
-def simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory,
+def simulate(vehicle: Vehicle, ctrl: Controller | CrazyfliePid, traj: Trajectory,
              config: SimConfig = SimConfig(), strict_feasibility: bool = False) -> Metrics:
     """Validate the inputs, then fly one rollout (jitted) and return its `Metrics`."""
     _validate(vehicle, ctrl, traj, config)
@@ -65,7 +75,7 @@ def simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory,
     return runner.single_rollout_program(False)(vehicle, ctrl, traj, config=config)
 
 
-def simulate_trace(vehicle: Vehicle, ctrl: Controller, traj: Trajectory,
+def simulate_trace(vehicle: Vehicle, ctrl: Controller | CrazyfliePid, traj: Trajectory,
                    config: SimConfig = SimConfig(),
                    strict_feasibility: bool = False) -> tuple[Metrics, Trace]:
     """Like `simulate`, also returning the `Trace` (every physics step) for plots."""
@@ -74,7 +84,7 @@ def simulate_trace(vehicle: Vehicle, ctrl: Controller, traj: Trajectory,
     return runner.single_rollout_program(True)(vehicle, ctrl, traj, config=config)
 
 
-def rollout_batch(vehicles: Vehicle, ctrls: Controller, trajs: Trajectory,
+def rollout_batch(vehicles: Vehicle, ctrls: Controller | CrazyfliePid, trajs: Trajectory,
                   config: SimConfig = SimConfig(), devices=None,
                   chunk_size: int | None = None) -> Metrics:
     """Many rollouts in one compiled call: every leaf carries a leading batch axis (see `stack`).
@@ -84,7 +94,10 @@ def rollout_batch(vehicles: Vehicle, ctrls: Controller, trajs: Trajectory,
     batch size or static structure does. Returns `Metrics` of NumPy arrays.
     """
     validate_vehicle(vehicles)
-    validate_controller(ctrls)
+    if isinstance(ctrls, CrazyfliePid):
+        validate_crazyflie_pid(ctrls, vehicles.position_hz)
+    else:
+        validate_controller(ctrls)
     validate_trajectory(trajs)
     return runner.run_batch(vehicles, ctrls, trajs, config, devices=devices,
                             chunk_size=chunk_size)

@@ -19,6 +19,19 @@ import jax.numpy as jnp
 
 from dcjax.model.attitude import AttitudeCommand, attitude_control
 from dcjax.model.controllers import Controller
+from dcjax.model.crazyflie_pid import (
+    DEG,
+    CrazyfliePid,
+    PositionLoopState,
+    attitude_rates,
+    euler_degrees,
+    hover_counts,
+    pid_zero,
+    position_velocity,
+    power_distribution,
+    pwm_rotor_thrusts,
+    rate_torques,
+)
 from dcjax.model.delay import (
     arrival_ticks,
     delay_line_prefill,
@@ -96,6 +109,7 @@ class Carry:
     position_state: PositionState
     rate_state: RateState
     mixer_state: MixerState
+    attitude_state: tuple        # the attitude loop's memory (the firmware's PIDs; () otherwise)
     command: AttitudeCommand     # attitude loop's held output
     force_line: jax.Array        # Δ_f ring buffer: position-loop packets (its held output)
     motor_line: jax.Array        # Δ_η ring buffer: mixer commands u (its held output)
@@ -165,19 +179,9 @@ jax.tree_util.register_dataclass(
     Constants, data_fields=[f.name for f in dataclasses.fields(Constants)], meta_fields=[])
 
 
-def setup(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfig):
-    """Cast the inputs to the config's dtype and build the initial carry and the constants.
-
-    The vehicle starts exactly on the reference (position, velocity, attitude and rates from
-    flatness, rotors at the thrust it needs) and the delay lines hold the reference's past
-    samples, so a rollout has no start-up transient.
-    """
-    dtype = config.jnp_dtype
-    vehicle, ctrl, traj = _cast(vehicle, dtype), _cast(ctrl, dtype), _cast(traj, dtype)
-    loops = loop_structure(vehicle, config)
-    dt, dt_mix, dt_pos = config.dt, loops.dt_mixer, loops.dt_position
-    cap_f, cap_eta = config.position_delay_capacity, config.mixer_delay_capacity
-
+def _constants(vehicle: Vehicle, config: SimConfig, loops) -> Constants:
+    """The delays as the reads use them, the allocation, the rotor limit and the motor decays."""
+    dt = config.dt
     ticks_f, ticks_eta = delays_in_ticks(vehicle, loops, config)
     if config.delay_read == "exact":
         # Δ_f: the attitude loop samples, so a packet counts from its first tick after arrival.
@@ -192,49 +196,158 @@ def setup(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfi
         delay_f = split_delay(ticks_f)
         delay_eta = split_delay(ticks_eta)
         switch_at = jnp.zeros_like(ticks_eta)
-    consts = Constants(
+    return Constants(
         alloc=allocation_matrix(vehicle), alloc_inv=allocation_inverse(vehicle),
         eta_max=max_rotor_thrust(vehicle),
         decays=tuple(switch_decays(vehicle.motor_gain, s, switch_at) for s in (0.0, 0.5 * dt, dt)),
         delay_f=delay_f, delay_eta=delay_eta)
 
-    sample_times_f = -jnp.arange(cap_f).astype(dtype) * dt_pos
+
+def _initial_carry(config: SimConfig, loops, consts: Constants, body0, u0, history_f,
+                   history_eta, position_state, rate_state, mixer_state, attitude_state,
+                   command) -> Carry:
+    """The carry at t = 0 from a law's initial states and its delay lines' past samples."""
+    dtype = config.jnp_dtype
+    motor_line = delay_line_prefill(history_eta, config.mixer_delay_capacity)
+    zero = jnp.zeros((), dtype)
+    return Carry(
+        body=body0, eta=u0, position_state=position_state, rate_state=rate_state,
+        mixer_state=mixer_state, attitude_state=attitude_state, command=command,
+        force_line=delay_line_prefill(history_f, config.position_delay_capacity),
+        motor_line=motor_line,
+        # in effect just before t = 0: the command one whole step older than the first read
+        motor_command=delay_line_read(motor_line, 0, (consts.delay_eta[0] + 1,
+                                                      consts.delay_eta[1]),
+                                      loops.steps_per_mixer),
+        sum_sq=zero, max_sq=zero, diverged_at=-jnp.ones((), dtype),
+        step=jnp.zeros((), jnp.int32),
+    )
+
+
+def setup(vehicle: Vehicle, ctrl, traj: Trajectory, config: SimConfig):
+    """Cast the inputs to the config's dtype and build the initial carry and the constants.
+
+    The vehicle starts exactly on the reference (position, velocity, attitude and rates from
+    flatness, rotors at the thrust it needs) and the delay lines hold the reference's past
+    samples, so a rollout has no start-up transient. ctrl: a chapter `Controller` or the
+    firmware's `CrazyfliePid` (its start: `firmware_setup`).
+    """
+    dtype = config.jnp_dtype
+    vehicle, ctrl, traj = _cast(vehicle, dtype), _cast(ctrl, dtype), _cast(traj, dtype)
+    loops = loop_structure(vehicle, config)
+    consts = _constants(vehicle, config, loops)
+    if isinstance(ctrl, CrazyfliePid):
+        return (vehicle, ctrl, traj), firmware_setup(vehicle, ctrl, traj, config, loops,
+                                                     consts), consts
+    dt_mix, dt_pos = loops.dt_mixer, loops.dt_position
+    sample_times_f = -jnp.arange(config.position_delay_capacity).astype(dtype) * dt_pos
     history_f = jax.vmap(lambda t: reference_packet(vehicle, ctrl, traj, t, dt_pos))(
         sample_times_f)
-    sample_times_eta = -jnp.arange(cap_eta).astype(dtype) * dt_mix
+    sample_times_eta = -jnp.arange(config.mixer_delay_capacity).astype(dtype) * dt_mix
     history_eta = jax.vmap(lambda t: reference_rotor_thrusts(vehicle, traj, t))(sample_times_eta)
-    motor_line = delay_line_prefill(history_eta, cap_eta)
     zero = jnp.zeros((), dtype)
     body0 = reference_body_state(traj, zero)
     f0, f_prev = reference_force(vehicle, traj, zero), reference_force(vehicle, traj, -dt_pos)
     u0 = reference_rotor_thrusts(vehicle, traj, zero)
     wrench0 = matvec(consts.alloc, u0)
-    carry = Carry(
-        body=body0, eta=u0,
+    carry = _initial_carry(
+        config, loops, consts, body0, u0, history_f, history_eta,
         position_state=PositionState(integral=jnp.zeros(3, dtype), prev_force=f_prev,
                                      force_rate=(f0 - f_prev) / dt_pos),
         rate_state=RateState(integral=jnp.zeros(3, dtype),
                              prev_err=(1.0 - ctrl.use_flatness) * body0.omega_b),
         mixer_state=MixerState(prev_torque=wrench0[1:], torque_rate=jnp.zeros(3, dtype)),
-        command=attitude_control(history_f[0], body0),
-        force_line=delay_line_prefill(history_f, cap_f),
-        motor_line=motor_line,
-        # in effect just before t = 0: the command one whole step older than the first read
-        motor_command=delay_line_read(motor_line, 0, (delay_eta[0] + 1, delay_eta[1]),
-                                      loops.steps_per_mixer),
-        sum_sq=zero, max_sq=zero, diverged_at=-jnp.ones((), dtype),
-        step=jnp.zeros((), jnp.int32),
-    )
+        attitude_state=(), command=attitude_control(history_f[0], body0))
     return (vehicle, ctrl, traj), carry, consts
 
 
-def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimConfig,
+# ---- the two laws: what each loop computes, by controller ----------------------------------------
+# Every loop rate, delay line, motor and physics step is shared; a law says what the position,
+# attitude and mixer ticks compute and hold.
+
+class ChapterLaw:
+    """The five controllers of the chapter (Table 5.2): one law with switches."""
+
+    @staticmethod
+    def position(vehicle, ctrl, traj, t, body, state, dt_pos):
+        return position_control(vehicle, ctrl, evaluate(traj, t), body, state, dt_pos)
+
+    @staticmethod
+    def attitude(ctrl, packet, body, state, dt_att):
+        return attitude_control(packet, body), state
+
+    @staticmethod
+    def mixer(vehicle, ctrl, command, body, rate_state, mixer_state, consts, dt_mix):
+        torque, rate_state = rate_control(vehicle, ctrl, command, body.omega_b, rate_state,
+                                          dt_mix)
+        u, mixer_state = mix(ctrl, command, body.quat, torque, consts.alloc_inv, consts.eta_max,
+                             mixer_state, dt_mix)
+        return u, rate_state, mixer_state
+
+
+class FirmwareLaw:
+    """The Crazyflie firmware's PID cascade (`dcjax.model.crazyflie_pid`).
+
+    packet (position → attitude, through Δ_f): roll°, legacy pitch°, thrust counts, yaw_d°;
+    command (attitude → rate loop): desired rates (deg/s, legacy pitch) and thrust counts."""
+
+    @staticmethod
+    def position(vehicle, ctrl, traj, t, body, state, dt_pos):
+        ref = evaluate(traj, t)
+        yaw = euler_degrees(body.quat)[2]
+        out, state = position_velocity(ctrl, ref.pos, body.pos, body.vel, yaw, state,
+                                       1.0 / dt_pos)
+        return jnp.concatenate([out, (ref.yaw * DEG)[None]]), state
+
+    @staticmethod
+    def attitude(ctrl, packet, body, state, dt_att):
+        attitude_d = jnp.stack([packet[0], packet[1], packet[3]])
+        rates_d, state = attitude_rates(ctrl, attitude_d, body.quat, state, 1.0 / dt_att)
+        return jnp.concatenate([rates_d, packet[2:3]]), state
+
+    @staticmethod
+    def mixer(vehicle, ctrl, command, body, rate_state, mixer_state, consts, dt_mix):
+        torques, rate_state = rate_torques(ctrl, command[:3], body.omega_b, rate_state,
+                                           1.0 / dt_mix)
+        pwm = power_distribution(ctrl, command[3], torques)
+        u = jnp.clip(pwm_rotor_thrusts(vehicle, ctrl, pwm), 0.0, consts.eta_max)
+        return u, rate_state, mixer_state
+
+
+def firmware_setup(vehicle: Vehicle, ctrl: CrazyfliePid, traj: Trajectory, config: SimConfig,
+                   loops, consts: Constants) -> Carry:
+    """The firmware cascade's start: on the reference (as the chapter's), level packets at the
+    thrust counts that hover the plant, and the z-velocity integrator already holding that
+    thrust above thrustBase (as it does in a steady flight); every other integrator at 0."""
+    dtype = config.jnp_dtype
+    zero = jnp.zeros((), dtype)
+    body0 = reference_body_state(traj, zero)
+    hover = hover_counts(vehicle, ctrl)
+    yaw_at = lambda t: evaluate(traj, t).yaw * DEG  # noqa: E731
+    times_f = -jnp.arange(config.position_delay_capacity).astype(dtype) * loops.dt_position
+    history_f = jax.vmap(lambda t: jnp.stack([zero, zero, hover, yaw_at(t)]))(times_f)
+    u0 = pwm_rotor_thrusts(vehicle, ctrl, power_distribution(ctrl, hover, jnp.zeros(3, dtype)))
+    history_eta = jnp.tile(u0, (config.mixer_delay_capacity, 1))
+    ki_z = ctrl.vel_ki[2]
+    integ_z = jnp.where(ki_z > 0, (hover - ctrl.thrust_base) / (1000.0 * jnp.where(
+        ki_z > 0, ki_z, 1.0)), 0.0)
+    vel = pid_zero(3, dtype)
+    vel = dataclasses.replace(vel, integ=vel.integ.at[2].set(integ_z))
+    return _initial_carry(
+        config, loops, consts, body0, u0, history_f, history_eta,
+        position_state=PositionLoopState(pos=pid_zero(3, dtype), vel=vel),
+        rate_state=pid_zero(3, dtype), mixer_state=(), attitude_state=pid_zero(3, dtype),
+        command=jnp.stack([zero, zero, zero, hover]))
+
+
+def _simulate(vehicle: Vehicle, ctrl, traj: Trajectory, config: SimConfig,
               record: bool, excitation=None):
     (vehicle, ctrl, traj), carry, consts = setup(vehicle, ctrl, traj, config)
+    law = FirmwareLaw if isinstance(ctrl, CrazyfliePid) else ChapterLaw
     dtype = config.jnp_dtype
     loops = loop_structure(vehicle, config)
     dt, dt_mix, dt_pos = config.dt, loops.dt_mixer, loops.dt_position
-    alloc_inv, eta_max, decays = consts.alloc_inv, consts.eta_max, consts.decays
+    decays = consts.decays
     integrate = INTEGRATORS[config.integrator]
     bound_sq = config.divergence_bound**2
 
@@ -273,12 +386,10 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
         return c, out
 
     def mixer_tick(c: Carry, _):
-        torque, rate_state = rate_control(vehicle, ctrl, c.command, c.body.omega_b, c.rate_state,
-                                          dt_mix)
-        u, mixer_state = mix(ctrl, c.command, c.body.quat, torque, alloc_inv, eta_max,
-                             c.mixer_state, dt_mix)
+        u, rate_state, mixer_state = law.mixer(vehicle, ctrl, c.command, c.body, c.rate_state,
+                                               c.mixer_state, consts, dt_mix)
         if excitation is not None:
-            u = jnp.clip(u + excitation[c.step // loops.steps_per_mixer], 0.0, eta_max)
+            u = jnp.clip(u + excitation[c.step // loops.steps_per_mixer], 0.0, consts.eta_max)
         line = delay_line_push(c.motor_line, c.step // loops.steps_per_mixer, u)
         c = dataclasses.replace(c, motor_line=line, rate_state=rate_state, mixer_state=mixer_state)
         return jax.lax.scan(physics_step, c, length=loops.steps_per_mixer,
@@ -287,14 +398,16 @@ def _simulate(vehicle: Vehicle, ctrl: Controller, traj: Trajectory, config: SimC
     def attitude_tick(c: Carry, _):
         packet = delay_line_read(c.force_line, c.step // loops.steps_per_attitude,
                                  consts.delay_f, loops.attitudes_per_position)
-        c = dataclasses.replace(c, command=attitude_control(packet, c.body))
+        command, attitude_state = law.attitude(ctrl, packet, c.body, c.attitude_state,
+                                               loops.dt_attitude)
+        c = dataclasses.replace(c, command=command, attitude_state=attitude_state)
         return jax.lax.scan(mixer_tick, c, length=loops.mixers_per_attitude,
                             unroll=config.unroll_inner)
 
     def position_tick(c: Carry, _):
         t = c.step.astype(dtype) * dt
-        packet, position_state = position_control(vehicle, ctrl, evaluate(traj, t), c.body,
-                                                  c.position_state, dt_pos)
+        packet, position_state = law.position(vehicle, ctrl, traj, t, c.body, c.position_state,
+                                              dt_pos)
         line = delay_line_push(c.force_line, c.step // loops.steps_per_position, packet)
         c = dataclasses.replace(c, force_line=line, position_state=position_state)
         return jax.lax.scan(attitude_tick, c, length=loops.attitudes_per_position)

@@ -8,6 +8,7 @@ import numpy as np
 
 from dcjax.errors import DcjaxError, check_finite, check_nonnegative, check_positive
 from dcjax.model.controllers import Controller, lead_times
+from dcjax.model.crazyflie_pid import UINT16_MAX, CrazyfliePid
 from dcjax.model.trajectory import Trajectory
 from dcjax.model.vehicle import Vehicle
 
@@ -42,6 +43,37 @@ def validate_controller(ctrl: Controller) -> None:
     tau_f, tau_eta = lead_times(ctrl)
     check_nonnegative("lead time (Λ_f⁻¹ + Δ_f)", np.asarray(tau_f), "s")
     check_nonnegative("lead time (Λ_η⁻¹ + Δ_η)", np.asarray(tau_eta), "s")
+
+
+def validate_crazyflie_pid(ctrl: CrazyfliePid, position_hz: float) -> None:
+    """The firmware cascade's values: non-negative gains and integral limits, positive caps,
+    thrust counts in [0, 65535], D-filter cut-offs below half the position rate, a battery
+    above the firmware's 2 V sanity floor, compensation 0 or 1."""
+    for name in ("pos_kp", "pos_ki", "pos_kd", "vel_kp", "vel_ki", "vel_kd", "att_kp",
+                 "att_ki", "att_kd", "rate_kp", "rate_ki", "rate_kd", "pos_ilimit",
+                 "att_ilimit", "rate_ilimit"):
+        check_nonnegative(f"crazyflie_pid.{name}", np.asarray(getattr(ctrl, name)))
+    for name in ("vel_max", "rp_limit", "thrust_max"):
+        check_positive(f"crazyflie_pid.{name}", np.asarray(getattr(ctrl, name)))
+    for name in ("thrust_base", "thrust_min"):
+        v = check_finite(f"crazyflie_pid.{name}", np.asarray(getattr(ctrl, name)))
+        if np.any((v < 0) | (v > UINT16_MAX)):
+            raise DcjaxError(f"crazyflie_pid.{name} = {v.tolist()} counts: must lie in [0, 65535]")
+    for name in ("pos_filter_hz", "vel_filter_hz"):
+        v = check_nonnegative(f"crazyflie_pid.{name}", np.asarray(getattr(ctrl, name)), "Hz")
+        if np.any(v >= 0.5 * position_hz):
+            raise DcjaxError(f"crazyflie_pid.{name} = {v.tolist()} Hz: a D-filter cut-off must "
+                             f"be below half the position loop's {position_hz:g} Hz (0: off)")
+    vbat = check_finite("crazyflie_pid.vbat", np.asarray(ctrl.vbat))
+    if np.any(vbat < 2.0):
+        raise DcjaxError(f"crazyflie_pid.vbat = {vbat.tolist()} V: below the firmware's 2 V "
+                         f"floor for battery compensation")
+    check_finite("crazyflie_pid.vmotor2thrust", np.asarray(ctrl.vmotor2thrust))
+    comp = check_finite("crazyflie_pid.battery_compensation",
+                        np.asarray(ctrl.battery_compensation))
+    if not np.all((comp == 0) | (comp == 1)):
+        raise DcjaxError(f"crazyflie_pid.battery_compensation is a switch and must be 0 or 1, "
+                         f"got {comp.tolist()}")
 
 
 def validate_trajectory(traj: Trajectory) -> None:

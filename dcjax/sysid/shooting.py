@@ -49,58 +49,23 @@ from dcjax.errors import DcjaxError
 from dcjax.model.delay import split_delay
 from dcjax.model.dynamics import RigidBodyState, flapping_torque, rk4_step
 from dcjax.model.motors import switch_decays, switched_motor_response
+from dcjax.model.pwm import (  # noqa: F401  (the maps are part of this module's interface)
+    COMMAND_MAPS,
+    DEFAULT_VBAT_REF,
+    butterworth2,
+    command_for_thrust,
+    rotor_thrust,
+)
 from dcjax.model.rotation import quat_to_rotation
 from dcjax.model.vehicle import Vehicle, wrench_from_thrusts
 from dcjax.sysid.flightlog import FlightLog, longest_run
 
-# Command → per-rotor thrust maps. coefficients (a2, a1, a0): f = a2 c² + a1 c + a0 in N, for
-# the command c at the reference battery voltage; full_scale is the command at 100 % duty.
-COMMAND_MAPS = {
-    "forster2015": {
-        "coefficients": (2.130295e-11, 1.032633e-6, 5.484560e-4),
-        "full_scale": 65535.0,
-        "source": ("J. Förster, 'System Identification of the Crazyflie 2.0 Nano Quadrocopter', "
-                   "BSc thesis, ETH Zürich, 2015: per-rotor thrust (N) against the 16-bit PWM "
-                   "command on a load cell"),
-    },
-}
-# The Crazyflie firmware logs the PWM duty after its battery compensation (motors.c,
-# motorsSetRatio), so the motor sees duty·vbat: the map reads the command at vbat_ref.
-DEFAULT_VBAT_REF = 3.7     # V, a LiPo cell's nominal voltage
 # NanoBench / Crazyflie motors M1 (front right), M2 (back right), M3 (back left), M4 (front
 # left) as dcjax rotors 1..4 at 45°, 135°, 225°, 315° (front left first): the log's columns
 # in the order [M4, M3, M2, M1] (Bitcraze, Crazyflie 2.x motor numbering; checked on the logs:
 # docs/model.md §8).
 NANOBENCH_MOTOR_ORDER = (4, 3, 2, 1)
 CHANNELS = ("gyro_x", "gyro_y", "gyro_z", "acc_z")
-
-
-def rotor_thrust(command, vbat, coefficients, vbat_ref, scale):
-    """Per-rotor thrust (N) of logged commands (..., 4) at battery voltage vbat (...,)."""
-    a2, a1, a0 = coefficients
-    c = command * (vbat / vbat_ref)[..., None] if vbat_ref else command
-    return scale * ((a2 * c + a1) * c + a0) * (command > 0)
-
-
-def command_for_thrust(thrust, vbat, coefficients, vbat_ref, scale):
-    """The inverse of `rotor_thrust` (NumPy): the command that gives `thrust` (N)."""
-    a2, a1, a0 = coefficients
-    f = np.maximum(np.asarray(thrust) / scale, a0)
-    c = (-a1 + np.sqrt(a1 * a1 + 4.0 * a2 * (f - a0))) / (2.0 * a2)
-    return c / (np.asarray(vbat)[..., None] / vbat_ref) if vbat_ref else c
-
-
-def butterworth2(cutoff_hz: float, dt: float):
-    """(b, a) of a 2nd-order Butterworth low-pass at cutoff_hz sampled every dt: the bilinear
-    transform with the cut-off pre-warped (K = tan(π fc dt)), as the Crazyflie firmware's lpf2p.
-    y[n] = b0 x[n] + b1 x[n-1] + b2 x[n-2] − a1 y[n-1] − a2 y[n-2]."""
-    if not 0.0 < cutoff_hz < 0.5 / dt:
-        raise DcjaxError(f"a sensor low-pass at {cutoff_hz:g} Hz must lie in (0, {0.5 / dt:g}) "
-                         f"Hz, below the Nyquist frequency of the grid at dt = {dt:g} s")
-    k = np.tan(np.pi * cutoff_hz * dt)
-    c = 1.0 + np.sqrt(2.0) * k + k * k
-    b0 = k * k / c
-    return (b0, 2.0 * b0, b0), (2.0 * (k * k - 1.0) / c, (1.0 - np.sqrt(2.0) * k + k * k) / c)
 
 
 def lowpass_taps(cutoff_hz: float, dt: float, tail: float = 1e-7) -> np.ndarray:

@@ -1,0 +1,409 @@
+"""The Crazyflie firmware's default PID cascade, in dcjax's closed loop (docs/model.md §4b).
+
+The firmware (bitcraze/crazyflie-firmware, GPL-3; read for its facts, not copied) flies
+position → velocity → attitude → rate → power distribution, in its own units: metres and m/s,
+degrees and deg/s, thrust and torque in 16-bit counts. What each stage does, and the file it is
+read from:
+
+- `pid_update` — one PID (src/modules/src/pid.c): error = desired − measured (wrapped into
+  ±180° for yaw), P + I + D with the integral clamped to ±iLimit, the derivative a backward
+  difference optionally low-passed (lpf2p, the 2nd-order Butterworth of `dcjax.model.pwm`),
+  the output clamped to ±outputLimit (0: unclamped).
+- `position_velocity` — the position loop at 100 Hz (position_controller_pid.c): in the
+  body-yaw frame, position PIDs give a velocity setpoint capped at ±1.1·xVelMax (no velocity
+  feed-forward from an absolute-position setpoint); velocity PIDs give roll and pitch in degrees
+  (capped at ±1.1·rLimit, then ±rLimit) and the thrust counts 1000·out + thrustBase, at least
+  thrustMin, in [0, 65535].
+- `attitude_rates` — the attitude PIDs at 500 Hz (attitude_pid_controller.c): roll, pitch,
+  yaw in degrees → desired body rates in deg/s. The firmware's pitch is inverted ("legacy CF2
+  body coordinate system", stabilizer_types.h), and so is its pitch rate (−gyro.y).
+- `rate_torques` — the rate PIDs at 500 Hz: deg/s → roll, pitch, yaw commands saturated to
+  ±32767; controller_pid.c negates the yaw command.
+- `power_distribution` — the legacy X mix (power_distribution_quadrotor.c): per motor thrust ±
+  roll/2 ± pitch/2 ± yaw; the battery compensation (motors.c: a count is a force request
+  count/65535·THRUST_MAX, turned into the motor voltage the firmware's VMOTOR2THRUST cubic needs,
+  as a fraction of the battery voltage); and the cap that lowers all four by the largest
+  excess over 65535 (powerDistributionCap), floored at 0.
+- `pwm_rotor_thrusts` — the plant: PWM at the battery voltage through the Förster map, scaled so
+  that full PWM gives the vehicle's η_max (`Vehicle.thrust_to_weight`).
+
+Not modelled: the integer truncations of the counts (≤ 1 count), the supervisor, the thrust = 0
+reset, the yaw rate mode and yawMaxDelta, a velocity or attitude setpoint mode, and the state
+estimator (the loops see the true state).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+
+from dcjax.errors import DcjaxError
+from dcjax.model.pwm import COMMAND_MAPS, DEFAULT_VBAT_REF
+from dcjax.model.vehicle import Vehicle, max_rotor_thrust
+
+UINT16_MAX = 65535.0
+INT16_MAX = 32767.0
+THRUST_SCALE = 1000.0          # position_controller_pid.c: thrust counts per unit of vz output
+OVERHEAD = 1.10                # rpLimitOverhead and velMaxOverhead
+DEG = 180.0 / math.pi
+# Crazyflie motors M1..M4 as dcjax rotors: rotor 1 (front left) is M4, 2 is M3, 3 is M2, 4 is M1
+ROTOR_OF_MOTOR = (3, 2, 1, 0)  # index of each dcjax rotor's motor in (M1, M2, M3, M4)
+
+# The gains file's keys: the firmware's parameter names (group.name, as the Crazyflie client
+# shows them) or, for compile-time constants, its macro names; each maps to (field, axis).
+_AXES3 = ("x", "y", "z")
+_RPY = ("roll", "pitch", "yaw")
+PARAMETERS: dict[str, tuple[str, int | None]] = {}
+for _i, _a in enumerate(_AXES3):
+    for _k in ("Kp", "Ki", "Kd"):
+        PARAMETERS[f"posCtlPid.{_a}{_k}"] = (f"pos_{_k.lower()}", _i)
+        PARAMETERS[f"velCtlPid.v{_a}{_k}"] = (f"vel_{_k.lower()}", _i)
+    PARAMETERS[f"posCtlPid.{_a}VelMax"] = ("vel_max", _i)
+for _i, _a in enumerate(_RPY):
+    for _k in ("kp", "ki", "kd"):
+        PARAMETERS[f"pid_attitude.{_a}_{_k}"] = (f"att_{_k}", _i)
+        PARAMETERS[f"pid_rate.{_a}_{_k}"] = (f"rate_{_k}", _i)
+    PARAMETERS[f"PID_{_a.upper()}_INTEGRATION_LIMIT"] = ("att_ilimit", _i)
+    PARAMETERS[f"PID_{_a.upper()}_RATE_INTEGRATION_LIMIT"] = ("rate_ilimit", _i)
+PARAMETERS.update({
+    "posCtlPid.rLimit": ("rp_limit", 0), "posCtlPid.pLimit": ("rp_limit", 1),
+    "posCtlPid.thrustBase": ("thrust_base", None), "posCtlPid.thrustMin": ("thrust_min", None),
+    "DEFAULT_PID_INTEGRATION_LIMIT": ("pos_ilimit", None),
+    "PID_POS_XY_FILT_CUTOFF": ("pos_filter_hz", 0), "PID_POS_Z_FILT_CUTOFF": ("pos_filter_hz", 1),
+    "PID_VEL_XY_FILT_CUTOFF": ("vel_filter_hz", 0), "PID_VEL_Z_FILT_CUTOFF": ("vel_filter_hz", 1),
+    "VMOTOR2THRUST0": ("vmotor2thrust", 0), "VMOTOR2THRUST1": ("vmotor2thrust", 1),
+    "VMOTOR2THRUST2": ("vmotor2thrust", 2), "VMOTOR2THRUST3": ("vmotor2thrust", 3),
+    "THRUST_MAX": ("thrust_max", None),
+    "battery_compensation": ("battery_compensation", None),
+    "vbat": ("vbat", None),
+})
+del _i, _a, _k
+
+
+@dataclasses.dataclass(frozen=True)
+class CrazyfliePid:
+    """The firmware cascade's gains and limits, in the firmware's units (a pytree of array
+    leaves; `PARAMETERS` names each). Axes: x, y, z for the position and velocity PIDs; roll,
+    pitch, yaw for the attitude and rate PIDs.
+
+    Attributes:
+        pos_kp, pos_ki, pos_kd: position PIDs, (m/s)/m etc., (3,).
+        vel_kp, vel_ki, vel_kd: velocity PIDs, deg per m/s (x, y) and output units per m/s (z).
+        pos_ilimit: the position and velocity PIDs' integral limit (pid.h's default).
+        vel_max: xVelMax, yVelMax, zVelMax, m/s (the cap is 1.1× these; z at least 0.5).
+        rp_limit: rLimit, pLimit, deg.
+        thrust_base, thrust_min: counts.
+        pos_filter_hz, vel_filter_hz: the D-term low-pass cut-offs (xy, z), Hz (0: off).
+        att_kp, att_ki, att_kd, att_ilimit: attitude PIDs (deg/s per deg), (3,).
+        rate_kp, rate_ki, rate_kd, rate_ilimit: rate PIDs (counts per deg/s), (3,).
+        vmotor2thrust: the firmware's motor voltage → thrust cubic (N; V), (4,).
+        thrust_max: N per motor at 65535 counts (the compensation's scale).
+        battery_compensation: 1.0 on, 0.0 off.
+        vbat: the battery voltage the loop flies at, V.
+    """
+
+    pos_kp: jax.Array
+    pos_ki: jax.Array
+    pos_kd: jax.Array
+    vel_kp: jax.Array
+    vel_ki: jax.Array
+    vel_kd: jax.Array
+    pos_ilimit: jax.Array
+    vel_max: jax.Array
+    rp_limit: jax.Array
+    thrust_base: jax.Array
+    thrust_min: jax.Array
+    pos_filter_hz: jax.Array
+    vel_filter_hz: jax.Array
+    att_kp: jax.Array
+    att_ki: jax.Array
+    att_kd: jax.Array
+    att_ilimit: jax.Array
+    rate_kp: jax.Array
+    rate_ki: jax.Array
+    rate_kd: jax.Array
+    rate_ilimit: jax.Array
+    vmotor2thrust: jax.Array
+    thrust_max: jax.Array
+    battery_compensation: jax.Array
+    vbat: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    CrazyfliePid, data_fields=[f.name for f in dataclasses.fields(CrazyfliePid)], meta_fields=[])
+
+# platform_defaults_cf2.h and platform_defaults.h (legacy propellers), pid.h
+FIRMWARE_DEFAULTS = {
+    "pos_kp": [2.0, 2.0, 2.0], "pos_ki": [0.0, 0.0, 0.5], "pos_kd": [0.0, 0.0, 0.0],
+    "vel_kp": [25.0, 25.0, 25.0], "vel_ki": [1.0, 1.0, 15.0], "vel_kd": [0.0, 0.0, 0.0],
+    "pos_ilimit": 5000.0, "vel_max": [1.0, 1.0, 1.0], "rp_limit": [20.0, 20.0],
+    "thrust_base": 36000.0, "thrust_min": 20000.0,
+    "pos_filter_hz": [20.0, 20.0], "vel_filter_hz": [20.0, 20.0],
+    "att_kp": [6.0, 6.0, 6.0], "att_ki": [3.0, 3.0, 1.0], "att_kd": [0.0, 0.0, 0.35],
+    "att_ilimit": [20.0, 20.0, 360.0],
+    "rate_kp": [250.0, 250.0, 120.0], "rate_ki": [500.0, 500.0, 16.7], "rate_kd": [2.5, 2.5, 0.0],
+    "rate_ilimit": [33.3, 33.3, 166.7],
+    "vmotor2thrust": [-0.014830744918356092, 0.04724465241828281, -0.01847364358025878,
+                      0.005960923942142],
+    "thrust_max": 0.1125, "battery_compensation": 1.0, "vbat": DEFAULT_VBAT_REF,
+}
+
+
+def crazyflie_pid(dtype=jnp.float32, **overrides) -> CrazyfliePid:
+    """The firmware's defaults, with fields replaced by `overrides` (field names)."""
+    unknown = sorted(set(overrides) - set(FIRMWARE_DEFAULTS))
+    if unknown:
+        raise DcjaxError(f"crazyflie_pid has no field(s) {unknown}; fields: "
+                         f"{sorted(FIRMWARE_DEFAULTS)}")
+    values = {**FIRMWARE_DEFAULTS, **overrides}
+    return CrazyfliePid(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
+
+
+def with_parameters(ctrl: CrazyfliePid, params: dict) -> CrazyfliePid:
+    """ctrl with firmware-named parameters set ({"posCtlPid.xKp": 2.5, ...})."""
+    import difflib
+
+    fields = {}
+    for name, value in params.items():
+        if name not in PARAMETERS:
+            close = difflib.get_close_matches(name, PARAMETERS, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise DcjaxError(f"unknown crazyflie_pid parameter {name!r}{hint} (the firmware's "
+                             f"names: docs/model.md §4b)")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(
+                value):
+            raise DcjaxError(f"crazyflie_pid parameter {name!r} = {value!r}: expected a finite "
+                             f"number")
+        field, axis = PARAMETERS[name]
+        current = fields.get(field, getattr(ctrl, field))
+        fields[field] = (jnp.asarray(value, current.dtype) if axis is None
+                         else current.at[axis].set(value))
+    return dataclasses.replace(ctrl, **fields)
+
+
+# ---- one PID ------------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class PidState:
+    """integ, prev_error, and the D filter's two delay elements (d1, d2): each (axes,)."""
+
+    integ: jax.Array
+    prev_error: jax.Array
+    d1: jax.Array
+    d2: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    PidState, data_fields=["integ", "prev_error", "d1", "d2"], meta_fields=[])
+
+
+def pid_zero(n: int, dtype) -> PidState:
+    z = jnp.zeros(n, dtype)
+    return PidState(integ=z, prev_error=z, d1=z, d2=z)
+
+
+def lpf2p_coefficients(cutoff_hz, rate_hz):
+    """lpf2p's (b0, b1, b2, a1, a2) per axis (arrays); a cut-off of 0 passes the signal."""
+    cutoff = jnp.asarray(cutoff_hz)
+    on = cutoff > 0
+    k = jnp.tan(jnp.pi * jnp.where(on, cutoff, 1.0) / rate_hz)
+    c = 1.0 + jnp.sqrt(2.0) * k + k * k
+    b0 = k * k / c
+    a1 = 2.0 * (k * k - 1.0) / c
+    a2 = (1.0 - jnp.sqrt(2.0) * k + k * k) / c
+    one, zero = jnp.ones_like(b0), jnp.zeros_like(b0)
+    return (jnp.where(on, b0, one), jnp.where(on, 2.0 * b0, zero), jnp.where(on, b0, zero),
+            jnp.where(on, a1, zero), jnp.where(on, a2, zero))
+
+
+def lpf2p_apply(x, d1, d2, coefficients):
+    """One sample through the firmware's lpf2p (direct form II): (y, d1', d2')."""
+    b0, b1, b2, a1, a2 = coefficients
+    d0 = x - d1 * a1 - d2 * a2
+    return d0 * b0 + d1 * b1 + d2 * b2, d0, d1
+
+
+def wrap_degrees(angle):
+    """An angle in degrees wrapped into [−180, 180)."""
+    return jnp.mod(angle + 180.0, 360.0) - 180.0
+
+
+def pid_update(desired, measured, state: PidState, kp, ki, kd, ilimit, output_limit, dt,
+               d_filter=None, yaw_axis=None):
+    """One pidUpdate per axis: (output, new state). ilimit, output_limit: 0 for none.
+    d_filter: lpf2p coefficients for the derivative (None: raw); yaw_axis: a boolean mask of
+    the axes whose error is an angle in degrees, wrapped into ±180."""
+    error = desired - measured
+    if yaw_axis is not None:
+        error = jnp.where(yaw_axis, wrap_degrees(error), error)
+    deriv = (error - state.prev_error) / dt
+    d1, d2 = state.d1, state.d2
+    if d_filter is not None:
+        deriv, d1, d2 = lpf2p_apply(deriv, d1, d2, d_filter)
+    integ = state.integ + error * dt
+    integ = jnp.where(ilimit != 0, jnp.clip(integ, -ilimit, ilimit), integ)
+    out = kp * error + kd * deriv + ki * integ
+    out = jnp.where(output_limit != 0, jnp.clip(out, -output_limit, output_limit), out)
+    return out, PidState(integ=integ, prev_error=error, d1=d1, d2=d2)
+
+
+# ---- the cascade --------------------------------------------------------------------------------
+
+def euler_degrees(quat):
+    """(roll, pitch, yaw) in degrees of a unit quaternion (w, x, y, z), Z-Y-X, as the firmware's
+    state estimate reports them (before its pitch inversion)."""
+    w, x, y, z = quat[0], quat[1], quat[2], quat[3]
+    roll = jnp.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = jnp.arcsin(jnp.clip(2.0 * (w * y - z * x), -1.0, 1.0))
+    yaw = jnp.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return jnp.stack([roll, pitch, yaw]) * DEG
+
+
+def to_body_yaw(vec, yaw_deg):
+    """The x, y of a world vector in the body-yaw frame (z unchanged)."""
+    c, s = jnp.cos(yaw_deg / DEG), jnp.sin(yaw_deg / DEG)
+    return jnp.stack([vec[0] * c + vec[1] * s, -vec[0] * s + vec[1] * c, vec[2]])
+
+
+@dataclasses.dataclass(frozen=True)
+class PositionLoopState:
+    pos: PidState
+    vel: PidState
+
+
+jax.tree_util.register_dataclass(PositionLoopState, data_fields=["pos", "vel"], meta_fields=[])
+
+
+def position_velocity(ctrl: CrazyfliePid, setpoint_pos, pos, vel, yaw_deg,
+                      state: PositionLoopState, rate_hz):
+    """One position-loop tick: (roll°, legacy pitch°, thrust counts), new state.
+
+    The velocity setpoint is the position PIDs' output only (an absolute-position setpoint
+    carries no velocity feed-forward)."""
+    dt = 1.0 / rate_hz
+    xy_z = lambda pair: jnp.stack([pair[0], pair[0], pair[1]])  # noqa: E731
+    pos_filter = lpf2p_coefficients(xy_z(ctrl.pos_filter_hz), rate_hz)
+    vel_filter = lpf2p_coefficients(xy_z(ctrl.vel_filter_hz), rate_hz)
+    vel_cap = OVERHEAD * jnp.stack([ctrl.vel_max[0], ctrl.vel_max[1],
+                                    jnp.maximum(ctrl.vel_max[2], 0.5)])
+    vel_sp, pos_state = pid_update(to_body_yaw(setpoint_pos, yaw_deg), to_body_yaw(pos, yaw_deg),
+                                   state.pos, ctrl.pos_kp, ctrl.pos_ki, ctrl.pos_kd,
+                                   ctrl.pos_ilimit, vel_cap, dt, pos_filter)
+    out_cap = jnp.stack([OVERHEAD * ctrl.rp_limit[1], OVERHEAD * ctrl.rp_limit[0],
+                         jnp.asarray(UINT16_MAX / 2.0 / THRUST_SCALE, vel.dtype)])
+    out, vel_state = pid_update(vel_sp, to_body_yaw(vel, yaw_deg), state.vel, ctrl.vel_kp,
+                                ctrl.vel_ki, ctrl.vel_kd, ctrl.pos_ilimit, out_cap, dt,
+                                vel_filter)
+    pitch = jnp.clip(-out[0], -ctrl.rp_limit[1], ctrl.rp_limit[1])
+    roll = jnp.clip(-out[1], -ctrl.rp_limit[0], ctrl.rp_limit[0])
+    thrust = jnp.clip(jnp.maximum(out[2] * THRUST_SCALE + ctrl.thrust_base, ctrl.thrust_min),
+                      0.0, UINT16_MAX)
+    return jnp.stack([roll, pitch, thrust]), PositionLoopState(pos=pos_state, vel=vel_state)
+
+
+def firmware_attitude(quat):
+    """The attitude the firmware's loops see: roll, legacy (inverted) pitch, yaw, degrees."""
+    rpy = euler_degrees(quat)
+    return rpy * jnp.array([1.0, -1.0, 1.0], rpy.dtype)
+
+
+def firmware_rates(omega_b):
+    """The body rates the rate loop sees: gyro x, −y, z in deg/s."""
+    return omega_b * DEG * jnp.array([1.0, -1.0, 1.0], omega_b.dtype)
+
+
+def attitude_rates(ctrl: CrazyfliePid, attitude_d, quat, state: PidState, rate_hz):
+    """One attitude tick: desired (roll, legacy pitch, yaw) rates, deg/s, and the new state."""
+    yaw = jnp.array([False, False, True])
+    zero = jnp.zeros_like(ctrl.att_kp)
+    return pid_update(attitude_d, firmware_attitude(quat), state, ctrl.att_kp, ctrl.att_ki,
+                      ctrl.att_kd, ctrl.att_ilimit, zero, 1.0 / rate_hz, yaw_axis=yaw)
+
+
+def rate_torques(ctrl: CrazyfliePid, rates_d, omega_b, state: PidState, rate_hz):
+    """One rate tick: the (roll, pitch, yaw) commands in counts, saturated to ±32767, with the
+    yaw negated as controller_pid.c does, and the new state."""
+    zero = jnp.zeros_like(ctrl.rate_kp)
+    out, state = pid_update(rates_d, firmware_rates(omega_b), state, ctrl.rate_kp, ctrl.rate_ki,
+                            ctrl.rate_kd, ctrl.rate_ilimit, zero, 1.0 / rate_hz)
+    out = jnp.clip(out, -INT16_MAX, INT16_MAX)
+    return out * jnp.array([1.0, 1.0, -1.0], out.dtype), state
+
+
+def legacy_mix(thrust, torques):
+    """powerDistributionLegacy: per motor (M1..M4) counts from thrust and (roll, pitch, yaw)."""
+    r, p, y = 0.5 * torques[0], 0.5 * torques[1], torques[2]
+    return jnp.stack([thrust - r + p + y, thrust - r - p - y, thrust + r - p + y,
+                      thrust + r + p - y])
+
+
+def motor_voltage(ctrl: CrazyfliePid, force):
+    """The motor voltage V ≥ 0 at which the firmware's cubic Σ c_i V^i gives `force` (N): four
+    Newton steps from the linear guess (the cubic is monotone on the battery's range)."""
+    c0, c1, c2, c3 = (ctrl.vmotor2thrust[i] for i in range(4))
+    v = jnp.maximum((force - c0) / c1, 0.0)
+    for _ in range(4):
+        f = ((c3 * v + c2) * v + c1) * v + c0
+        df = (3.0 * c3 * v + 2.0 * c2) * v + c1
+        v = jnp.maximum(v - (f - force) / df, 0.0)
+    return v
+
+
+def battery_compensated(ctrl: CrazyfliePid, counts):
+    """Counts as force requests (count/65535·THRUST_MAX) turned into the PWM ratio of the motor
+    voltage they need at ctrl.vbat (motors.c), where compensation is on; the counts otherwise."""
+    force = jnp.maximum(counts, 0.0) / UINT16_MAX * ctrl.thrust_max
+    compensated = UINT16_MAX * motor_voltage(ctrl, force) / ctrl.vbat
+    on = ctrl.battery_compensation > 0.5
+    return jnp.where(on, jnp.where(counts > 0, compensated, 0.0), counts)
+
+
+def power_cap(pwm):
+    """powerDistributionCap: all four lowered by the largest excess over 65535, floored at 0."""
+    excess = jnp.maximum(jnp.max(pwm) - UINT16_MAX, 0.0)
+    return jnp.maximum(pwm - excess, 0.0)
+
+
+def power_distribution(ctrl: CrazyfliePid, thrust, torques):
+    """The PWM of motors M1..M4 from thrust counts and the rate loop's commands."""
+    return power_cap(battery_compensated(ctrl, legacy_mix(thrust, torques)))
+
+
+def pwm_thrust_scale(vehicle: Vehicle, command_map: str = "forster2015"):
+    """The command map's scale at which full PWM at the reference voltage gives η_max."""
+    a2, a1, a0 = COMMAND_MAPS[command_map]["coefficients"]
+    full = COMMAND_MAPS[command_map]["full_scale"]
+    return max_rotor_thrust(vehicle) / ((a2 * full + a1) * full + a0)
+
+
+def pwm_rotor_thrusts(vehicle: Vehicle, ctrl: CrazyfliePid, pwm):
+    """The plant's rotor thrusts (dcjax rotor order), N, of motor PWM (M1..M4) at ctrl.vbat:
+    the Förster map of PWM·vbat/vbat_ref, scaled to the vehicle's η_max."""
+    a2, a1, a0 = COMMAND_MAPS["forster2015"]["coefficients"]
+    c = pwm * (ctrl.vbat / DEFAULT_VBAT_REF)
+    thrust = pwm_thrust_scale(vehicle) * ((a2 * c + a1) * c + a0) * (pwm > 0)
+    return jnp.stack([thrust[i] for i in ROTOR_OF_MOTOR])
+
+
+def hover_counts(vehicle: Vehicle, ctrl: CrazyfliePid):
+    """The thrust counts (before the mix) at which the plant's four rotors carry its weight:
+    the inverse of compensation and map, solved by bisection on [0, 65535]."""
+    weight = vehicle.mass * 9.81
+
+    def total(counts):
+        pwm = battery_compensated(ctrl, jnp.full(4, counts))
+        return jnp.sum(pwm_rotor_thrusts(vehicle, ctrl, power_cap(pwm)))
+
+    def step(bounds, _):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        below = total(mid) < weight
+        return (jnp.where(below, mid, lo), jnp.where(below, hi, mid)), None
+
+    zero = jnp.zeros((), ctrl.thrust_base.dtype)
+    (lo, hi), _ = jax.lax.scan(step, (zero, zero + UINT16_MAX), length=40)
+    return 0.5 * (lo + hi)
+
