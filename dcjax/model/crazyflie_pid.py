@@ -20,10 +20,10 @@ read from:
 - `rate_torques` — the rate PIDs at 500 Hz: deg/s → roll, pitch, yaw commands saturated to
   ±32767; controller_pid.c negates the yaw command.
 - `power_distribution` — the legacy X mix (power_distribution_quadrotor.c): per motor thrust ±
-  roll/2 ± pitch/2 ± yaw; the battery compensation (motors.c: a count is a force request
-  count/65535·THRUST_MAX, turned into the motor voltage the firmware's VMOTOR2THRUST cubic needs,
-  as a fraction of the battery voltage); and the cap that lowers all four by the largest
-  excess over 65535 (powerDistributionCap), floored at 0.
+  roll/2 ± pitch/2 ± yaw; the battery compensation (motors.c, motorsCompensateBatteryVoltage: a
+  count is a thrust request of count/65536·60 g, turned into the motor voltage
+  −0.0006239·g² + 0.088·g and then into the PWM fraction voltage / battery voltage); and the cap
+  that lowers all four by the largest excess over 65535 (powerDistributionCap), floored at 0.
 - `pwm_rotor_thrusts` — the plant: PWM at the battery voltage through the Förster map, scaled so
   that full PWM gives the vehicle's η_max (`Vehicle.thrust_to_weight`).
 
@@ -48,6 +48,10 @@ UINT16_MAX = 65535.0
 INT16_MAX = 32767.0
 THRUST_SCALE = 1000.0          # position_controller_pid.c: thrust counts per unit of vz output
 OVERHEAD = 1.10                # rpLimitOverhead and velMaxOverhead
+# motors.c, motorsCompensateBatteryVoltage: counts → grams → motor voltage (V)
+COMP_GRAMS_FULL = 60.0
+COMP_VOLTS_PER_GRAM = 0.088
+COMP_VOLTS_PER_GRAM2 = -0.0006239
 DEG = 180.0 / math.pi
 # Crazyflie motors M1..M4 as dcjax rotors: rotor 1 (front left) is M4, 2 is M3, 3 is M2, 4 is M1
 ROTOR_OF_MOTOR = (3, 2, 1, 0)  # index of each dcjax rotor's motor in (M1, M2, M3, M4)
@@ -74,9 +78,6 @@ PARAMETERS.update({
     "DEFAULT_PID_INTEGRATION_LIMIT": ("pos_ilimit", None),
     "PID_POS_XY_FILT_CUTOFF": ("pos_filter_hz", 0), "PID_POS_Z_FILT_CUTOFF": ("pos_filter_hz", 1),
     "PID_VEL_XY_FILT_CUTOFF": ("vel_filter_hz", 0), "PID_VEL_Z_FILT_CUTOFF": ("vel_filter_hz", 1),
-    "VMOTOR2THRUST0": ("vmotor2thrust", 0), "VMOTOR2THRUST1": ("vmotor2thrust", 1),
-    "VMOTOR2THRUST2": ("vmotor2thrust", 2), "VMOTOR2THRUST3": ("vmotor2thrust", 3),
-    "THRUST_MAX": ("thrust_max", None),
     "battery_compensation": ("battery_compensation", None),
     "vbat": ("vbat", None),
 })
@@ -99,8 +100,6 @@ class CrazyfliePid:
         pos_filter_hz, vel_filter_hz: the D-term low-pass cut-offs (xy, z), Hz (0: off).
         att_kp, att_ki, att_kd, att_ilimit: attitude PIDs (deg/s per deg), (3,).
         rate_kp, rate_ki, rate_kd, rate_ilimit: rate PIDs (counts per deg/s), (3,).
-        vmotor2thrust: the firmware's motor voltage → thrust cubic (N; V), (4,).
-        thrust_max: N per motor at 65535 counts (the compensation's scale).
         battery_compensation: 1.0 on, 0.0 off.
         vbat: the battery voltage the loop flies at, V.
     """
@@ -126,8 +125,6 @@ class CrazyfliePid:
     rate_ki: jax.Array
     rate_kd: jax.Array
     rate_ilimit: jax.Array
-    vmotor2thrust: jax.Array
-    thrust_max: jax.Array
     battery_compensation: jax.Array
     vbat: jax.Array
 
@@ -146,9 +143,7 @@ FIRMWARE_DEFAULTS = {
     "att_ilimit": [20.0, 20.0, 360.0],
     "rate_kp": [250.0, 250.0, 120.0], "rate_ki": [500.0, 500.0, 16.7], "rate_kd": [2.5, 2.5, 0.0],
     "rate_ilimit": [33.3, 33.3, 166.7],
-    "vmotor2thrust": [-0.014830744918356092, 0.04724465241828281, -0.01847364358025878,
-                      0.005960923942142],
-    "thrust_max": 0.1125, "battery_compensation": 1.0, "vbat": DEFAULT_VBAT_REF,
+    "battery_compensation": 1.0, "vbat": DEFAULT_VBAT_REF,
 }
 
 
@@ -340,25 +335,19 @@ def legacy_mix(thrust, torques):
                       thrust + r + p - y])
 
 
-def motor_voltage(ctrl: CrazyfliePid, force):
-    """The motor voltage V ≥ 0 at which the firmware's cubic Σ c_i V^i gives `force` (N): four
-    Newton steps from the linear guess (the cubic is monotone on the battery's range)."""
-    c0, c1, c2, c3 = (ctrl.vmotor2thrust[i] for i in range(4))
-    v = jnp.maximum((force - c0) / c1, 0.0)
-    for _ in range(4):
-        f = ((c3 * v + c2) * v + c1) * v + c0
-        df = (3.0 * c3 * v + 2.0 * c2) * v + c1
-        v = jnp.maximum(v - (f - force) / df, 0.0)
-    return v
+def motor_voltage(counts):
+    """The motor voltage (V) the firmware's compensation asks for a thrust request in counts:
+    g = count/65536·60 grams, V = −0.0006239·g² + 0.088·g (motors.c)."""
+    grams = counts / 65536.0 * COMP_GRAMS_FULL
+    return (COMP_VOLTS_PER_GRAM2 * grams + COMP_VOLTS_PER_GRAM) * grams
 
 
 def battery_compensated(ctrl: CrazyfliePid, counts):
-    """Counts as force requests (count/65535·THRUST_MAX) turned into the PWM ratio of the motor
-    voltage they need at ctrl.vbat (motors.c), where compensation is on; the counts otherwise."""
-    force = jnp.maximum(counts, 0.0) / UINT16_MAX * ctrl.thrust_max
-    compensated = UINT16_MAX * motor_voltage(ctrl, force) / ctrl.vbat
-    on = ctrl.battery_compensation > 0.5
-    return jnp.where(on, jnp.where(counts > 0, compensated, 0.0), counts)
+    """The PWM of thrust requests in counts: the compensation's motor voltage as a fraction of
+    ctrl.vbat (motors.c) where it is on, the counts otherwise; negative counts are 0."""
+    counts = jnp.maximum(counts, 0.0)
+    compensated = UINT16_MAX * motor_voltage(counts) / ctrl.vbat
+    return jnp.where(ctrl.battery_compensation > 0.5, compensated, counts)
 
 
 def power_cap(pwm):

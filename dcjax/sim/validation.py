@@ -53,7 +53,7 @@ def validate_crazyflie_pid(ctrl: CrazyfliePid, position_hz: float) -> None:
                  "att_ki", "att_kd", "rate_kp", "rate_ki", "rate_kd", "pos_ilimit",
                  "att_ilimit", "rate_ilimit"):
         check_nonnegative(f"crazyflie_pid.{name}", np.asarray(getattr(ctrl, name)))
-    for name in ("vel_max", "rp_limit", "thrust_max"):
+    for name in ("vel_max", "rp_limit"):
         check_positive(f"crazyflie_pid.{name}", np.asarray(getattr(ctrl, name)))
     for name in ("thrust_base", "thrust_min"):
         v = check_finite(f"crazyflie_pid.{name}", np.asarray(getattr(ctrl, name)))
@@ -68,7 +68,6 @@ def validate_crazyflie_pid(ctrl: CrazyfliePid, position_hz: float) -> None:
     if np.any(vbat < 2.0):
         raise DcjaxError(f"crazyflie_pid.vbat = {vbat.tolist()} V: below the firmware's 2 V "
                          f"floor for battery compensation")
-    check_finite("crazyflie_pid.vmotor2thrust", np.asarray(ctrl.vmotor2thrust))
     comp = check_finite("crazyflie_pid.battery_compensation",
                         np.asarray(ctrl.battery_compensation))
     if not np.all((comp == 0) | (comp == 1)):

@@ -115,17 +115,19 @@ def test_power_distribution_mixes_caps_and_floors():
     np.testing.assert_allclose(np.asarray(pwm), [30500.0, 29500.0, 30500.0, 29500.0])
 
 
-def test_battery_compensation_asks_the_voltage_the_firmwares_cubic_needs():
-    c = ctrl(vbat=3.9)
-    counts = jnp.array([20000.0, 36000.0, 50000.0, 65535.0], F64)
-    pwm = np.asarray(fw.battery_compensated(c, counts))
-    volts = pwm / 65535.0 * 3.9
-    c0, c1, c2, c3 = np.asarray(c.vmotor2thrust)
-    thrust = ((c3 * volts + c2) * volts + c1) * volts + c0
-    np.testing.assert_allclose(thrust, np.asarray(counts) / 65535.0 * 0.1125, rtol=1e-9)
+def test_battery_compensation_asks_the_motor_voltage_of_the_requested_grams():
+    """36000 counts = 32.959 g → −0.0006239·32.959² + 0.088·32.959 = 2.2227 V → at 3.9 V a PWM
+    of 65535·2.2227/3.9 = 37350; a fuller battery needs a smaller duty."""
+    counts = jnp.array([20000.0, 36000.0, 50000.0, 60000.0], F64)
+    pwm = np.asarray(fw.battery_compensated(ctrl(vbat=3.9), counts))
+    grams = 36000.0 / 65536.0 * 60.0
+    volts = -0.0006239 * grams ** 2 + 0.088 * grams
+    assert pwm[1] == pytest.approx(65535.0 * volts / 3.9, rel=1e-12)
+    assert pwm[1] == pytest.approx(37350.0, abs=1.0)
     assert np.all(np.diff(pwm) > 0)
-    lower = np.asarray(fw.battery_compensated(ctrl(vbat=4.2), counts))
-    assert np.all(lower < pwm)          # a fuller battery needs a smaller duty
+    assert np.all(np.asarray(fw.battery_compensated(ctrl(vbat=4.2), counts)) < pwm)
+    off = np.asarray(fw.battery_compensated(ctrl(battery_compensation=0.0), counts))
+    np.testing.assert_array_equal(off, np.asarray(counts))
 
 
 @pytest.mark.parametrize("demand, axis, sign", [
@@ -215,7 +217,9 @@ def test_a_vmapped_batch_equals_single_rollouts_and_gradients_match_finite_diffe
     def rmse_at(kp):
         return rollout(v, dataclasses.replace(ctrl(), pos_kp=jnp.array([kp, kp, 2.0])), traj,
                        config).rmse
-    grad = float(jax.jit(jax.grad(rmse_at))(2.0))
+    # not jit(grad): under the suite's --xla_backend_optimization_level=0 that one program
+    # returns NaN (at XLA's default level it equals this gradient to 1e-15)
+    grad = float(jax.grad(rmse_at)(2.0))
     h = 1e-4
     fd = (float(rmse_at(2.0 + h)) - float(rmse_at(2.0 - h))) / (2.0 * h)
     assert grad == pytest.approx(fd, rel=1e-4)
