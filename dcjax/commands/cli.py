@@ -1,4 +1,4 @@
-"""The `dcjax` command line: reproduce, sweep, tune, margin, identify, log, vehicle, bench.
+"""The `dcjax` command line: reproduce, sweep, tune, margin, identify, replay, log, vehicle, bench.
 
 This module (with the test configuration) is the only place that changes global JAX config:
 `dcjax.sim.runner.configure_jax` creates one CPU device per core (so sharded sweeps use every
@@ -118,6 +118,16 @@ def _cmd_identify(args) -> int:
     return 0
 
 
+def _cmd_replay(args) -> int:
+    import jax
+
+    from dcjax.commands.replay import run_replay_file
+
+    jax.config.update("jax_enable_x64", True)   # replay runs in float64, as identify
+    run_replay_file(args.config, out_dir=args.out, progress=not args.no_progress)
+    return 0
+
+
 def _cmd_vehicle(args) -> int:
     from dcjax.commands.config import parse_vehicle
     from dcjax.commands.vehicle_file import vehicle_toml
@@ -230,6 +240,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="score this vehicle file on the config's logs instead of fitting")
     p.add_argument("--no-progress", action="store_true", help="no progress lines")
     p.set_defaults(func=_cmd_identify)
+
+    p = sub.add_parser("replay", help="re-fly logged flights with the firmware's controller",
+                       description="Re-fly each logged flight's setpoint from its logged start "
+                                   "state with the Crazyflie firmware's PID cascade on a plant "
+                                   "(an identified plant.toml), all flights in one batch, and "
+                                   "compare the prediction with what the vehicle did "
+                                   "(docs/replay.md). Writes replay.json, replay.md and one "
+                                   "plot per flight.")
+    p.add_argument("config", help="replay config (TOML); see docs/replay.md")
+    p.add_argument("--out", default=None, help="output folder (default: results/<config name>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress lines")
+    p.set_defaults(func=_cmd_replay)
 
     p = sub.add_parser("log", help="describe a flight log",
                        description="What a flight log holds: its format, duration, each channel "

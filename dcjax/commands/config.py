@@ -260,3 +260,28 @@ def parse_sim_config(raw: dict, **defaults) -> SimConfig:
             kw[key] = (check_number(key, value) if key in ("duration", "dt", "divergence_bound")
                        else value)
     return SimConfig(**kw)
+
+
+def parse_log_entries(where: str, value, config_dir: str) -> tuple:
+    """A list of log paths or {path, start, stop} tables → `LogEntry`s (paths from the config's
+    folder; start and stop in s from a log's first row)."""
+    from dcjax.sysid.fit import LogEntry
+
+    if not isinstance(value, list):
+        raise DcjaxError(f"{where} must be a list of log paths or {{path, start, stop}} tables, "
+                         f"got {show(value)}")
+    out = []
+    for i, entry in enumerate(value):
+        w = f"{where}[{i}]"
+        if isinstance(entry, str):
+            entry = {"path": entry}
+        if not isinstance(entry, dict) or "path" not in entry:
+            raise DcjaxError(f"{w} must be a path or a table {{path, start, stop}}, got {show(entry)}")
+        check_keys(w, entry, {"path", "start", "stop"})
+        path = entry["path"]
+        if not isinstance(path, str):
+            raise DcjaxError(f"{w}.path must be a string, got {show(path)}")
+        path = path if os.path.isabs(path) else os.path.normpath(os.path.join(config_dir, path))
+        bounds = {k: check_number(f"{w}.{k}", entry[k]) for k in ("start", "stop") if k in entry}
+        out.append(LogEntry(path, **bounds))
+    return tuple(out)

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcjax.commands.config import parse_grid_axis, parse_int, parse_vehicle
+from dcjax.commands.config import parse_grid_axis, parse_int, parse_log_entries, parse_vehicle
 from dcjax.commands.outputs import Progress, atomic_write, config_name, provenance, read_toml
 from dcjax.commands.vehicle_file import vehicle_toml
 from dcjax.errors import DcjaxError, check_keys, check_number, show
@@ -52,27 +52,6 @@ TOP_KEYS = {"name", "vehicle", "format", "columns", "acc_unit", "motor_order", "
 MODEL_KEYS = {"window", "stride", "dt", "min_altitude", "skip", "command_hold", "command_map",
               "vbat_ref", "max_delay", "gyro_lowpass_hz", "acc_lowpass_hz"}
 FIT_KEYS = {"steps", "learning_rate", "mode", "loss", "grid"}
-def _log_entries(where: str, value, config_dir: str) -> tuple:
-    if not isinstance(value, list):
-        raise DcjaxError(f"{where} must be a list of log paths or {{path, start, stop}} tables, "
-                         f"got {show(value)}")
-    out = []
-    for i, entry in enumerate(value):
-        w = f"{where}[{i}]"
-        if isinstance(entry, str):
-            entry = {"path": entry}
-        if not isinstance(entry, dict) or "path" not in entry:
-            raise DcjaxError(f"{w} must be a path or a table {{path, start, stop}}, got {show(entry)}")
-        check_keys(w, entry, {"path", "start", "stop"})
-        path = entry["path"]
-        if not isinstance(path, str):
-            raise DcjaxError(f"{w}.path must be a string, got {show(path)}")
-        path = path if os.path.isabs(path) else os.path.normpath(os.path.join(config_dir, path))
-        bounds = {k: check_number(f"{w}.{k}", entry[k]) for k in ("start", "stop") if k in entry}
-        out.append(LogEntry(path, **bounds))
-    return tuple(out)
-
-
 def parse_identify(raw: dict, name: str = "identify", config_dir: str = ".") -> IdentifySpec:
     """An identify config (the shared vocabulary plus [logs], [model], [fit]); DcjaxError on
     anything unknown or out of range, naming the key and the value."""
@@ -101,8 +80,8 @@ def parse_identify(raw: dict, name: str = "identify", config_dir: str = ".") -> 
         raise DcjaxError("identify config needs a [logs] table with train = [...] (and "
                          "optionally test = [...])")
     check_keys("[logs]", logs, {"train", "test"})
-    train = _log_entries("logs.train", logs["train"], config_dir)
-    test = _log_entries("logs.test", logs.get("test", []), config_dir)
+    train = parse_log_entries("logs.train", logs["train"], config_dir)
+    test = parse_log_entries("logs.test", logs.get("test", []), config_dir)
     if not train:
         raise DcjaxError("logs.train is empty: the fit needs at least one log")
     model = raw.get("model", {})

@@ -396,3 +396,16 @@ def hover_counts(vehicle: Vehicle, ctrl: CrazyfliePid):
     (lo, hi), _ = jax.lax.scan(step, (zero, zero + UINT16_MAX), length=40)
     return 0.5 * (lo + hi)
 
+
+
+def initial_position_state(vehicle: Vehicle, ctrl: CrazyfliePid) -> PositionLoopState:
+    """The position loop's memory in a steady hover: the z-velocity integrator holding the
+    thrust counts that hover the plant above thrustBase; every other term at 0."""
+    dtype = ctrl.thrust_base.dtype
+    hover = hover_counts(vehicle, ctrl)
+    ki_z = ctrl.vel_ki[2]
+    integ_z = jnp.where(ki_z > 0, (hover - ctrl.thrust_base)
+                        / (THRUST_SCALE * jnp.where(ki_z > 0, ki_z, 1.0)), 0.0)
+    vel = pid_zero(3, dtype)
+    return PositionLoopState(pos=pid_zero(3, dtype),
+                             vel=dataclasses.replace(vel, integ=vel.integ.at[2].set(integ_z)))

@@ -162,8 +162,51 @@ def _sinusoid_derivatives(amplitude, omega, phase, t, orders: int):
     return [amplitude * omega**k * cycle[k % 4] for k in range(orders)]
 
 
-def evaluate(traj: Trajectory, t) -> Reference:
-    """The reference and its derivatives at time t (s, scalar)."""
+@dataclasses.dataclass(frozen=True)
+class SetpointTrack:
+    """A logged setpoint, held from each sample to the next as the firmware holds a setpoint
+    until the next one arrives, and the state the vehicle was in when it began (a pytree).
+
+    Attributes:
+        times: s from the rollout's start, increasing, (N,).
+        pos: m, world, (N, 3); yaw: rad, (N,).
+        start_pos, start_vel: m and m/s at t = 0, (3,); start_quat: (w, x, y, z), (4,);
+        start_omega: body rates, rad/s, (3,).
+    """
+
+    times: jax.Array
+    pos: jax.Array
+    yaw: jax.Array
+    start_pos: jax.Array
+    start_vel: jax.Array
+    start_quat: jax.Array
+    start_omega: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    SetpointTrack, data_fields=[f.name for f in dataclasses.fields(SetpointTrack)],
+    meta_fields=[])
+
+
+HELD_TOL_S = 1e-9     # a sample stamped within a nanosecond after t is already in effect
+
+
+def held_index(track: SetpointTrack, t):
+    """The sample in effect at t: the last with times <= t (within HELD_TOL_S, so that the
+    rounding of a log's time stamps cannot move a sample to the next loop tick; the first
+    before it)."""
+    i = jnp.searchsorted(track.times, t + HELD_TOL_S, side="right") - 1
+    return jnp.clip(i, 0, track.times.shape[0] - 1)
+
+
+def evaluate(traj: Trajectory | SetpointTrack, t) -> Reference:
+    """The reference and its derivatives at time t (s, scalar); a held setpoint has none."""
+    if isinstance(traj, SetpointTrack):
+        i = held_index(traj, t)
+        zero = jnp.zeros_like(traj.pos[i])
+        yaw0 = jnp.zeros_like(traj.yaw[i])
+        return Reference(pos=traj.pos[i], vel=zero, acc=zero, jerk=zero, snap=zero,
+                         yaw=traj.yaw[i], yaw_rate=yaw0, yaw_acc=yaw0)
     d = _sinusoid_derivatives(traj.amplitude, traj.omega, traj.phase, t, 5)
     yo, ya, yw, yp = traj.yaw[0], traj.yaw[1], traj.yaw[2], traj.yaw[3]
     y = _sinusoid_derivatives(ya, yw, yp, t, 3)
@@ -171,8 +214,10 @@ def evaluate(traj: Trajectory, t) -> Reference:
                      yaw=yo + y[0], yaw_rate=y[1], yaw_acc=y[2])
 
 
-def position(traj: Trajectory, t):
+def position(traj: Trajectory | SetpointTrack, t):
     """p_d(t) alone, m (3,): the cheap evaluation the metric needs every physics step."""
+    if isinstance(traj, SetpointTrack):
+        return traj.pos[held_index(traj, t)]
     return traj.center + traj.amplitude * jnp.sin(traj.omega * t + traj.phase)
 
 

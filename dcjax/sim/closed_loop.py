@@ -22,10 +22,10 @@ from dcjax.model.controllers import Controller
 from dcjax.model.crazyflie_pid import (
     DEG,
     CrazyfliePid,
-    PositionLoopState,
     attitude_rates,
     euler_degrees,
     hover_counts,
+    initial_position_state,
     pid_zero,
     position_velocity,
     power_distribution,
@@ -46,7 +46,7 @@ from dcjax.model.motors import switch_decays, switched_motor_response
 from dcjax.model.position import PositionState, position_control
 from dcjax.model.rate import RateState, rate_control
 from dcjax.model.rotation import matvec, rotation_to_quat
-from dcjax.model.trajectory import Trajectory, evaluate, position
+from dcjax.model.trajectory import SetpointTrack, Trajectory, evaluate, position
 from dcjax.model.vehicle import (
     GRAVITY,
     Vehicle,
@@ -316,26 +316,26 @@ class FirmwareLaw:
 
 def firmware_setup(vehicle: Vehicle, ctrl: CrazyfliePid, traj: Trajectory, config: SimConfig,
                    loops, consts: Constants) -> Carry:
-    """The firmware cascade's start: on the reference (as the chapter's), level packets at the
+    """The firmware cascade's start: on the reference (as the chapter's; a `SetpointTrack` at
+    its logged start state), level packets at the
     thrust counts that hover the plant, and the z-velocity integrator already holding that
     thrust above thrustBase (as it does in a steady flight); every other integrator at 0."""
     dtype = config.jnp_dtype
     zero = jnp.zeros((), dtype)
-    body0 = reference_body_state(traj, zero)
+    if isinstance(traj, SetpointTrack):         # a replayed flight starts where it was
+        body0 = RigidBodyState(pos=traj.start_pos, vel=traj.start_vel, quat=traj.start_quat,
+                               omega_b=traj.start_omega)
+    else:
+        body0 = reference_body_state(traj, zero)
     hover = hover_counts(vehicle, ctrl)
     yaw_at = lambda t: evaluate(traj, t).yaw * DEG  # noqa: E731
     times_f = -jnp.arange(config.position_delay_capacity).astype(dtype) * loops.dt_position
     history_f = jax.vmap(lambda t: jnp.stack([zero, zero, hover, yaw_at(t)]))(times_f)
     u0 = pwm_rotor_thrusts(vehicle, ctrl, power_distribution(ctrl, hover, jnp.zeros(3, dtype)))
     history_eta = jnp.tile(u0, (config.mixer_delay_capacity, 1))
-    ki_z = ctrl.vel_ki[2]
-    integ_z = jnp.where(ki_z > 0, (hover - ctrl.thrust_base) / (1000.0 * jnp.where(
-        ki_z > 0, ki_z, 1.0)), 0.0)
-    vel = pid_zero(3, dtype)
-    vel = dataclasses.replace(vel, integ=vel.integ.at[2].set(integ_z))
     return _initial_carry(
         config, loops, consts, body0, u0, history_f, history_eta,
-        position_state=PositionLoopState(pos=pid_zero(3, dtype), vel=vel),
+        position_state=initial_position_state(vehicle, ctrl),
         rate_state=pid_zero(3, dtype), mixer_state=(), attitude_state=pid_zero(3, dtype),
         command=jnp.stack([zero, zero, zero, hover]))
 

@@ -163,3 +163,64 @@ def micro_sd_log(vehicle: Vehicle, *, thrust_scale: float, seed: int = 0,
     flown = {k: getattr(log, k)[a:b] for k in ("gyro_b", "acc_b", "motors")}
     return dataclasses.replace(log, t=log.t[a:b] - log.t[a], **flown, vbat=None, quat=None,
                                pos=None, flight=(0, b - a))
+
+
+def write_replay_log(path: str, vehicle: Vehicle, ctrl, track, trace, config: SimConfig,
+                     ground_s: float = 0.5, vbat: float = DEFAULT_VBAT_REF) -> None:
+    """A flight of `crazyflie_pid` (its `SetpointTrack` and trace) written as a NanoBench CSV at
+    the track's sample times, after `ground_s` of rows on the ground with the motors off: the
+    state, the setpoint, the motor PWM and the position loop's commands as the firmware would
+    log them, the onboard estimate equal to the truth. For round trips through `dcjax replay`."""
+    import csv
+
+    from dcjax.model.crazyflie_pid import euler_degrees
+    from dcjax.sim.firmware_trace import held, position_commands, simulated_pwm
+    from dcjax.sysid.flightlog import NANOBENCH
+    from dcjax.sysid.replaylog import COMMANDS, ESTIMATE, SETPOINT, SETPOINT_YAW, VELOCITY
+
+    tr = jax.tree.map(np.asarray, trace)
+    times = np.asarray(track.times)
+    n = times.shape[0]
+    dt = config.dt
+
+    def state_at(values, start):
+        """values after each physics step, read at the sample times (the start at t = 0)."""
+        idx = np.rint(times / dt).astype(int) - 1
+        out = values[np.maximum(idx, 0)]
+        return np.where((idx < 0)[:, None], np.asarray(start)[None], out)
+
+    pos, vel = state_at(tr.pos, track.start_pos), state_at(tr.vel, track.start_vel)
+    quat, omega = state_at(tr.quat, track.start_quat), state_at(tr.omega_b, track.start_omega)
+    hover = simulated_pwm(vehicle, ctrl, tr.command[:1])
+    pwm = np.where(np.rint(times / dt)[:, None] < 1, hover,
+                   simulated_pwm(vehicle, ctrl, state_at(tr.command, tr.command[0])))
+    tick_t, commands = position_commands(vehicle, ctrl, track, trace, config)
+    cmd = held(tick_t, commands, times)
+    g = int(round(ground_s * 100.0))
+    rows = []
+    for k in range(-g, n):
+        ground = k < 0
+        i = max(k, 0)
+        t = ground_s + times[i] if not ground else ground_s + k * 0.01
+        p = np.array([pos[0, 0], pos[0, 1], 0.0]) if ground else pos[i]
+        q = np.array([1.0, 0.0, 0.0, 0.0]) if ground else quat[i]
+        v = np.zeros(3) if ground else vel[i]
+        w = np.zeros(3) if ground else omega[i]
+        m = np.zeros(4) if ground else pwm[i]
+        sp = np.array([p[0], p[1], 0.0]) if ground else np.asarray(track.pos)[i]
+        yaw = 0.0 if ground else float(np.asarray(track.yaw)[i])
+        c = np.zeros(3) if ground else cmd[i]
+        rpy = euler_degrees(jax.numpy.asarray(q))
+        row = {"t": t, "px": p[0], "py": p[1], "pz": p[2], "qx": q[1], "qy": q[2], "qz": q[3],
+               "qw": q[0], "roll": float(rpy[0]), "pitch": float(rpy[1]), "yaw": float(rpy[2]),
+               **dict(zip(VELOCITY, v)), **dict(zip(NANOBENCH["gyro"], w)),
+               **dict(zip(NANOBENCH["acc"], (0.0, 0.0, 1.0))),
+               **dict(zip(NANOBENCH["motors"], m)), **dict(zip(ESTIMATE, p)),
+               **dict(zip(SETPOINT, sp)), SETPOINT_YAW: np.degrees(yaw),
+               **dict(zip(COMMANDS, c)), "pwr_pm_vbat": vbat}
+        rows.append(row)
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: repr(float(x)) for k, x in row.items()})

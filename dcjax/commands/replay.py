@@ -1,0 +1,324 @@
+"""`dcjax replay`: re-fly logged flights with the vehicle's own firmware controller and compare
+the prediction with what the vehicle did (docs/replay.md).
+
+Each flight's logged setpoint becomes a `SetpointTrack` (held from sample to sample, as the
+firmware holds a setpoint) that starts from the logged state; every flight is re-flown by
+`crazyflie_pid` on the config's plant in one vmapped batch. Outputs: replay.json (one record
+per flight), replay.md (a table) and one PNG per flight.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dcjax.commands.config import parse_log_entries, parse_vehicle
+from dcjax.commands.outputs import (
+    Progress,
+    atomic_write,
+    config_name,
+    provenance,
+    read_toml,
+    write_json,
+)
+from dcjax.errors import DcjaxError, check_keys, show
+from dcjax.model import crazyflie_pid as fw
+from dcjax.model.trajectory import SetpointTrack
+from dcjax.model.vehicle import Vehicle
+from dcjax.sim import runner
+from dcjax.sim.clock import SimConfig, capacities_for_all
+from dcjax.sim.closed_loop import stack
+from dcjax.sim.firmware_trace import held, position_commands, simulated_pwm
+from dcjax.sim.validation import validate_crazyflie_pid
+from dcjax.sysid.replaylog import ReplayFlight, load_replay_flight
+
+TOP_KEYS = {"name", "vehicle", "controller", "gains", "format", "logs"}
+CONTROLLERS = ("crazyflie_pid",)
+MAX_LAG_S = 1.5              # the best time shift is searched over [0, MAX_LAG_S] s
+LAG_STEP_S = 0.01
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplaySpec:
+    name: str
+    vehicle_label: str
+    vehicle: Vehicle
+    gains: fw.CrazyfliePid
+    gains_source: str
+    fmt: str
+    flights: tuple
+    raw: dict
+
+
+def parse_gains(value, config_dir: str) -> tuple[fw.CrazyfliePid, str]:
+    """`gains`: absent (the firmware's defaults), a TOML file or a table of firmware-named
+    parameters (docs/model.md §4b)."""
+    base = fw.crazyflie_pid(jnp.float64)
+    if value is None:
+        return base, "firmware defaults"
+    if isinstance(value, str):
+        path = value if os.path.isabs(value) else os.path.join(config_dir, value)
+        table = read_toml(path, "gains file")
+        return fw.with_parameters(base, _flatten(table)), value
+    if isinstance(value, dict):
+        return fw.with_parameters(base, _flatten(value)), "the config's [gains] table"
+    raise DcjaxError(f"gains must be a gains file path or a table of firmware parameters, got "
+                     f"{show(value)}")
+
+
+def _flatten(table: dict, prefix: str = "") -> dict:
+    """{"posCtlPid": {"xKp": 2}} and {"posCtlPid.xKp": 2} alike → {"posCtlPid.xKp": 2}."""
+    out = {}
+    for key, value in table.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(_flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+def parse_replay(raw: dict, name: str = "replay", config_dir: str = ".") -> ReplaySpec:
+    check_keys("replay config", raw, TOP_KEYS)
+    label, vehicle = parse_vehicle("vehicle", raw.get("vehicle", "crazyflie"), config_dir,
+                                   dtype=jnp.float64)
+    controller = raw.get("controller", "crazyflie_pid")
+    if controller not in CONTROLLERS:
+        raise DcjaxError(f"controller must be one of {list(CONTROLLERS)} (a replay flies the "
+                         f"vehicle's own firmware controller), got {show(controller)}")
+    gains, source = parse_gains(raw.get("gains"), config_dir)
+    validate_crazyflie_pid(gains, vehicle.position_hz)
+    fmt = raw.get("format", "nanobench")
+    logs = raw.get("logs")
+    if not isinstance(logs, dict) or "flights" not in logs:
+        raise DcjaxError("replay config needs a [logs] table with flights = [...]")
+    check_keys("[logs]", logs, {"flights"})
+    flights = parse_log_entries("logs.flights", logs["flights"], config_dir)
+    if not flights:
+        raise DcjaxError("logs.flights is empty: give at least one flight log")
+    return ReplaySpec(name=raw.get("name", name), vehicle_label=label, vehicle=vehicle,
+                      gains=gains, gains_source=source, fmt=fmt, flights=flights, raw=raw)
+
+
+def load_replay(path: str) -> ReplaySpec:
+    return parse_replay(read_toml(path, "replay config"), config_name(path),
+                        os.path.dirname(os.path.abspath(path)))
+
+
+# ---- the batch ----------------------------------------------------------------------------------
+
+def setpoint_track(flight: ReplayFlight, n: int) -> SetpointTrack:
+    """The flight's setpoint from its segment's start (t = 0), padded to n samples by holding
+    the last, and its logged start state (Vicon pose and velocity, gyro rates)."""
+    times = flight.t - flight.t[0]
+    pad = n - times.shape[0]
+    last = times[-1]
+    times = np.concatenate([times, last + 1.0 + np.arange(pad)])
+    edge = lambda x: np.concatenate([x, np.repeat(x[-1:], pad, axis=0)])  # noqa: E731
+    return SetpointTrack(times=times, pos=edge(flight.setpoint), yaw=edge(flight.setpoint_yaw),
+                         start_pos=flight.pos[0], start_vel=flight.vel[0],
+                         start_quat=flight.quat[0], start_omega=flight.gyro[0])
+
+
+# A replay more than this far from its setpoint has left the flight (a logged setpoint can
+# jump by a metre, as where a circle starts, so the simulator's default 1 m is too tight).
+DIVERGED_M = 5.0
+
+
+def sim_config(vehicle: Vehicle, seconds: float) -> SimConfig:
+    """float64, long enough for `seconds` in whole position ticks."""
+    ticks = math.ceil(seconds * vehicle.position_hz - 1e-9) + 1
+    return capacities_for_all([vehicle], SimConfig(duration=ticks / vehicle.position_hz,
+                                                   dtype="float64",
+                                                   divergence_bound=DIVERGED_M))
+
+
+def fly(spec: ReplaySpec, flights: list[ReplayFlight], vehicles=None):
+    """Every flight re-flown in one batch: (config, ctrls, tracks, metrics, traces; NumPy)."""
+    n = max(f.t.shape[0] for f in flights)
+    tracks = [setpoint_track(f, n) for f in flights]
+    ctrls = [dataclasses.replace(spec.gains, vbat=jnp.asarray(float(np.mean(f.vbat))))
+             for f in flights]
+    vehicles = vehicles or [spec.vehicle] * len(flights)
+    config = sim_config(spec.vehicle, max(f.t[-1] - f.t[0] for f in flights))
+    metrics, trace = runner.run_batch(stack(vehicles), stack(ctrls), stack(tracks), config,
+                                      trace=True)
+    return config, ctrls, tracks, metrics, trace
+
+
+# ---- the metrics --------------------------------------------------------------------------------
+
+def rms(x) -> float:
+    x = np.asarray(x)
+    return float(np.sqrt(np.mean(np.sum(x * x, axis=-1) if x.ndim > 1 else x * x)))
+
+
+def best_lag(t, setpoint, pos) -> float:
+    """The time shift τ ∈ [0, MAX_LAG_S] of the setpoint that brings it closest to the
+    position (RMS over the samples with t − τ inside the segment)."""
+    lags = np.arange(0.0, MAX_LAG_S + 1e-9, LAG_STEP_S)
+    errs = []
+    for lag in lags:
+        keep = t - lag >= t[0]
+        errs.append(rms(pos[keep] - held(t, setpoint, t[keep] - lag)))
+    return float(lags[int(np.argmin(errs))])
+
+
+def sampled(trace_t, values, t):
+    """A trace's values (sampled after every physics step) at times t (linear)."""
+    return np.stack([np.interp(t, trace_t, values[:, j]) for j in range(values.shape[1])], -1)
+
+
+def flight_record(spec: ReplaySpec, flight: ReplayFlight, ctrl, track, trace,
+                  config: SimConfig) -> dict:
+    t = flight.t - flight.t[0]
+    sim_pos = sampled(np.asarray(trace.t), np.asarray(trace.pos), t)
+    measured = rms(flight.pos - flight.setpoint)
+    predicted = rms(sim_pos - flight.setpoint)
+    pwm = simulated_pwm(spec.vehicle, ctrl, sampled(np.asarray(trace.t),
+                                                    np.asarray(trace.command), t))
+    tick_t, commands = position_commands(spec.vehicle, ctrl, track, trace, config)
+    cmd = held(tick_t, commands, t)
+    logged = flight.commands
+    thrust_std = float(np.std(logged[:, 2]))
+    return {
+        "log": os.path.splitext(os.path.basename(flight.path))[0], "path": flight.path,
+        "segment_s": list(flight.segment_s), "samples": len(t),
+        "measured_rmse_m": measured, "predicted_rmse_m": predicted,
+        "ratio": predicted / measured,
+        "replay_error_m": rms(sim_pos - flight.pos),
+        "measured_lag_s": best_lag(t, flight.setpoint, flight.pos),
+        "predicted_lag_s": best_lag(t, flight.setpoint, sim_pos),
+        "pwm_nrmse": rms((pwm - flight.motors).ravel()) / float(np.std(flight.motors)),
+        "attitude_cmd_rmse_deg": rms((cmd[:, :2] - logged[:, :2]).ravel()),
+        "thrust_cmd_nrmse": rms(cmd[:, 2] - logged[:, 2]) / thrust_std if thrust_std else None,
+        "thrust_cmd_mean": {"predicted": float(np.mean(cmd[:, 2])),
+                            "logged": float(np.mean(logged[:, 2]))},
+        "vbat_mean_V": float(ctrl.vbat),
+        "excluded": None,
+        "_plot": {"t": t, "setpoint": flight.setpoint, "measured": flight.pos,
+                  "predicted": sim_pos},
+    }
+
+
+def excluded_record(flight: ReplayFlight) -> dict:
+    return {"log": os.path.splitext(os.path.basename(flight.path))[0], "path": flight.path,
+            "segment_s": list(flight.segment_s), "samples": len(flight.t),
+            "measured_rmse_m": None, "predicted_rmse_m": None, "ratio": None,
+            "replay_error_m": None, "measured_lag_s": None, "predicted_lag_s": None,
+            "pwm_nrmse": None, "attitude_cmd_rmse_deg": None, "thrust_cmd_nrmse": None,
+            "diverged_at_s": None, "excluded": flight.excluded}
+
+
+# ---- outputs ------------------------------------------------------------------------------------
+
+COLUMNS = [("log", "flight", "{}"), ("measured_rmse_m", "measured RMSE (m)", "{:.3f}"),
+           ("predicted_rmse_m", "predicted RMSE (m)", "{:.3f}"), ("ratio", "ratio", "{:.2f}"),
+           ("replay_error_m", "replay error (m)", "{:.3f}"),
+           ("measured_lag_s", "measured lag (s)", "{:.2f}"),
+           ("predicted_lag_s", "predicted lag (s)", "{:.2f}"),
+           ("pwm_nrmse", "PWM NRMSE", "{:.2f}"),
+           ("attitude_cmd_rmse_deg", "roll/pitch cmd RMSE (°)", "{:.2f}"),
+           ("thrust_cmd_nrmse", "thrust cmd NRMSE", "{:.2f}")]
+
+
+def replay_table(records: list[dict]) -> str:
+    head = "| " + " | ".join(h for _, h, _ in COLUMNS) + " |"
+    rule = "|" + "---|" * len(COLUMNS)
+    rows = []
+    for r in records:
+        if r["excluded"]:
+            rows.append(f"| {r['log']} | excluded: {r['excluded']} |" + " |" * (len(COLUMNS) - 2))
+            continue
+        cells = ["—" if r[k] is None else f.format(r[k]) for k, _, f in COLUMNS]
+        if r["diverged_at_s"] is not None:
+            cells[0] += f" (diverged at {r['diverged_at_s']:.1f} s)"
+        rows.append("| " + " | ".join(cells) + " |")
+    return "\n".join([head, rule, *rows]) + "\n"
+
+
+def plot_flight(record: dict, out_file: str):
+    from dcjax.commands.outputs import pyplot
+
+    plt = pyplot()
+    p = record["_plot"]
+    fig, (top, err) = plt.subplots(1, 2, figsize=(12, 5))
+    top.plot(p["setpoint"][:, 0], p["setpoint"][:, 1], color="0.6", lw=1.0, label="setpoint")
+    top.plot(p["measured"][:, 0], p["measured"][:, 1], color="C0", lw=1.2, label="measured (Vicon)")
+    top.plot(p["predicted"][:, 0], p["predicted"][:, 1], color="C1", lw=1.2, ls="--",
+             label="predicted (replay)")
+    top.set_aspect("equal")
+    top.set_xlabel("x (m)")
+    top.set_ylabel("y (m)")
+    top.legend(loc="upper right", fontsize=8)
+    top.set_title(f"{record['log']}: top view")
+    err.plot(p["t"], np.linalg.norm(p["measured"] - p["setpoint"], axis=1), color="C0",
+             label=f"measured − setpoint (RMSE {record['measured_rmse_m']:.3f} m)")
+    err.plot(p["t"], np.linalg.norm(p["predicted"] - p["setpoint"], axis=1), color="C1",
+             label=f"predicted − setpoint (RMSE {record['predicted_rmse_m']:.3f} m)")
+    err.plot(p["t"], np.linalg.norm(p["predicted"] - p["measured"], axis=1), color="C2", lw=0.8,
+             label=f"predicted − measured (RMSE {record['replay_error_m']:.3f} m)")
+    err.set_xlabel("time in the segment (s)")
+    err.set_ylabel("position error (m)")
+    err.grid(alpha=0.3)
+    err.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_file, dpi=110)
+    plt.close(fig)
+
+
+def replay(spec: ReplaySpec, out_dir: str | None, progress: bool = True) -> dict:
+    """Re-fly every flight; write replay.json, replay.md and the plots when out_dir."""
+    say = Progress(progress).say
+    started = time.perf_counter()
+    flights = [load_replay_flight(e.path, spec.fmt, e.start, e.stop) for e in spec.flights]
+    flown = [f for f in flights if f.excluded is None]
+    say(f"replay {spec.name}: {len(flown)} of {len(flights)} flights on {spec.vehicle_label} "
+        f"with crazyflie_pid ({spec.gains_source})")
+    records = {}
+    if flown:
+        config, ctrls, tracks, metrics, trace = fly(spec, flown)
+        for i, f in enumerate(flown):
+            one = jax.tree.map(lambda x, i=i: x[i], trace)
+            records[f.path] = flight_record(spec, f, ctrls[i], tracks[i], one, config)
+            at = float(metrics.diverged_at[i])
+            records[f.path]["diverged_at_s"] = at if bool(metrics.diverged[i]) else None
+    ordered = [records[f.path] if f.excluded is None else excluded_record(f) for f in flights]
+    seconds = time.perf_counter() - started
+    for r in ordered:
+        if r["excluded"]:
+            say(f"  {r['log']}: excluded ({r['excluded']})")
+        elif r["diverged_at_s"] is not None:
+            say(f"  {r['log']}: the replay diverged at {r['diverged_at_s']:.1f} s (measured "
+                f"{r['measured_rmse_m']:.3f} m)")
+        else:
+            say(f"  {r['log']}: measured {r['measured_rmse_m']:.3f} m, predicted "
+                f"{r['predicted_rmse_m']:.3f} m (ratio {r['ratio']:.2f}), replay error "
+                f"{r['replay_error_m']:.3f} m, lag {r['measured_lag_s']:.2f} / "
+                f"{r['predicted_lag_s']:.2f} s")
+    result = {"provenance": provenance(spec.raw, "replay"), "name": spec.name,
+              "vehicle": spec.vehicle_label, "controller": "crazyflie_pid",
+              "gains": spec.gains_source, "seconds": seconds,
+              "flights": [{k: v for k, v in r.items() if k != "_plot"} for r in ordered]}
+    if out_dir:
+        os.makedirs(out_dir, exist_ok=True)
+        write_json(os.path.join(out_dir, "replay.json"), result)
+        atomic_write(os.path.join(out_dir, "replay.md"),
+                     f"# replay {spec.name}: {spec.vehicle_label}, crazyflie_pid\n\n"
+                     + replay_table(ordered))
+        for r in ordered:
+            if not r["excluded"]:
+                plot_flight(r, os.path.join(out_dir, f"{r['log']}.png"))
+        say(f"  wrote {out_dir}/replay.json, replay.md and {len(flown)} plots ({seconds:.1f} s)")
+    return result
+
+
+def run_replay_file(path: str, out_dir: str | None = None, progress: bool = True) -> dict:
+    spec = load_replay(path)
+    return replay(spec, out_dir or os.path.join("results", spec.name), progress)

@@ -1,0 +1,164 @@
+"""`dcjax replay`: a synthetic round trip (crazyflie_pid flown on a known plant, written as a
+NanoBench log, replayed) and bad input refused with one error line."""
+
+import csv
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dcjax.commands.cli import main
+from dcjax.commands.replay import best_lag, parse_replay, replay
+from dcjax.commands.vehicle_file import vehicle_toml
+from dcjax.model.crazyflie_pid import crazyflie_pid
+from dcjax.model.trajectory import SetpointTrack
+from dcjax.model.vehicle import crazyflie
+from dcjax.sim.clock import SimConfig, capacities_for_all
+from dcjax.sim.closed_loop import rollout_trace
+from dcjax.sysid.synthetic import write_replay_log
+
+F64 = jnp.float64
+
+
+@pytest.fixture(scope="module")
+def flown(tmp_path_factory):
+    """A 6 s slow circle (r = 0.5 m, 6 s period) from its start at rest, setpoints at 100 Hz,
+    flown by crazyflie_pid on the preset at thrust to weight 2, and its NanoBench log."""
+    with jax.enable_x64(True):
+        v = crazyflie(F64, thrust_to_weight=2.0)
+        ctrl = crazyflie_pid(F64)
+        times = np.arange(600) * 0.01
+        w = 2.0 * np.pi / 6.0
+        sp = np.stack([0.5 * np.cos(w * times), 0.5 * np.sin(w * times), np.ones_like(times)], -1)
+        track = SetpointTrack(times=jnp.asarray(times), pos=jnp.asarray(sp),
+                              yaw=jnp.zeros(600, F64), start_pos=jnp.asarray(sp[0]),
+                              start_vel=jnp.zeros(3, F64),
+                              start_quat=jnp.array([1.0, 0.0, 0.0, 0.0], F64),
+                              start_omega=jnp.zeros(3, F64))
+        config = capacities_for_all([v], SimConfig(duration=6.0, dtype="float64",
+                                                   divergence_bound=5.0))
+        _, trace = jax.jit(rollout_trace, static_argnames="config")(v, ctrl, track,
+                                                                    config=config)
+        folder = tmp_path_factory.mktemp("replay")
+        log = folder / "synthetic_circle.csv"
+        write_replay_log(str(log), v, ctrl, track, trace, config)
+        plant = folder / "plant.toml"
+        plant.write_text(vehicle_toml(v))
+    return folder, log, plant, trace
+
+
+def _config(folder, log, plant, extra=""):
+    cfg = folder / "replay.toml"
+    cfg.write_text(f'vehicle = "{plant}"\ncontroller = "crazyflie_pid"\n{extra}\n'
+                   f'[logs]\nflights = ["{log}"]\n')
+    return cfg
+
+
+def test_a_replayed_synthetic_flight_reproduces_itself(flown, tmp_path):
+    """The replay flies the logged setpoint from the logged start with the same plant and
+    gains: under 1 mm from the flight it replays, ratio 1.00 ± 0.01, the same lag, and the
+    logged commands recomputed."""
+    folder, log, plant, _ = flown
+    cfg = _config(folder, log, plant)
+    out = tmp_path / "out"
+    assert main(["replay", str(cfg), "--out", str(out), "--no-progress"]) == 0
+    result = json.loads((out / "replay.json").read_text())
+    (record,) = result["flights"]
+    assert record["excluded"] is None and record["diverged_at_s"] is None
+    assert record["replay_error_m"] < 1e-3, record
+    assert abs(record["ratio"] - 1.0) < 0.01, record
+    assert abs(record["predicted_lag_s"] - record["measured_lag_s"]) <= 0.01
+    assert 0.3 < record["measured_lag_s"] < 0.7          # the 1/kp lag of the position loop
+    assert record["attitude_cmd_rmse_deg"] < 0.05 and record["pwm_nrmse"] < 0.01, record
+    assert record["measured_rmse_m"] > 0.1               # the flight does lag its setpoint
+    assert "provenance" in result and (out / "replay.md").read_text().count("|") > 20
+    assert (out / "synthetic_circle.png").stat().st_size > 0
+
+
+def test_the_best_lag_recovers_a_known_shift():
+    t = np.arange(1000) * 0.01
+    sp = np.stack([np.cos(t), np.sin(t), np.ones_like(t)], -1)
+    pos = np.stack([np.cos(t - 0.37), np.sin(t - 0.37), np.ones_like(t)], -1)
+    assert best_lag(t, sp, pos) == pytest.approx(0.37, abs=0.006)
+
+
+def _rewrite(src, dst, change):
+    with open(src, newline="") as f:
+        rows = list(csv.DictReader(f))
+    rows = change(rows)
+    with open(dst, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def _drop_setpoints(rows):
+    return [{k: v for k, v in r.items() if not k.startswith("sp_ctrltarget")} for r in rows]
+
+
+def _grounded(rows):
+    for r in rows:
+        r["pz"] = "0.05"
+    return rows
+
+
+def _still(rows):
+    for r in rows:
+        r["sp_ctrltarget_x"], r["sp_ctrltarget_y"] = "0.5", "0.0"
+    return rows
+
+
+@pytest.mark.parametrize("change, message", [
+    (_drop_setpoints, "lacks column.*sp_ctrltarget_x.*replay needs the setpoints"),
+    (_grounded, "never leaves the ground"),
+    (_still, "no segment where the setpoint moves at cruise altitude"),
+])
+def test_bad_logs_get_one_error_line(flown, tmp_path, capsys, change, message):
+    folder, log, plant, _ = flown
+    bad = tmp_path / "bad.csv"
+    _rewrite(log, bad, change)
+    cfg = _config(tmp_path, bad, plant)
+    assert main(["replay", str(cfg), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("dcjax: error: "), err
+    import re
+    assert re.search(message, err[0]), err[0]
+
+
+def test_an_unknown_gain_names_the_closest(flown, tmp_path, capsys):
+    folder, log, plant, _ = flown
+    cfg = _config(tmp_path, log, plant, '[gains]\n"posCtlPid.xKP" = 2.5')
+    assert main(["replay", str(cfg), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "did you mean 'posCtlPid.xKp'" in err[0], err
+
+
+def test_gains_tables_and_files_set_the_firmware_parameters(flown, tmp_path):
+    folder, log, plant, _ = flown
+    raw = {"vehicle": str(plant), "logs": {"flights": [str(log)]},
+           "gains": {"posCtlPid": {"xKp": 2.5}, "pid_rate.yaw_ki": 20.0}}
+    spec = parse_replay(raw)
+    assert np.asarray(spec.gains.pos_kp).tolist() == [2.5, 2.0, 2.0]
+    assert float(spec.gains.rate_ki[2]) == 20.0
+    spec = parse_replay({**raw, "gains": "configs/crazyflie_pid_gains.toml"})
+    default = crazyflie_pid(F64)
+    for name in ("pos_kp", "vel_ki", "att_kd", "rate_ilimit", "thrust_base"):
+        np.testing.assert_allclose(np.asarray(getattr(spec.gains, name)),
+                                   np.asarray(getattr(default, name)))
+
+
+def test_a_log_of_another_format_is_refused():
+    from dcjax.errors import DcjaxError
+    from dcjax.sysid.replaylog import load_replay_flight
+
+    with pytest.raises(DcjaxError, match="no setpoint channels"):
+        load_replay_flight("log10", "crazyflie_usd")
+
+
+def test_replay_runs_the_api_without_writing(flown):
+    folder, log, plant, _ = flown
+    spec = parse_replay({"vehicle": str(plant), "logs": {"flights": [str(log)]}})
+    result = replay(spec, None, progress=False)
+    assert result["flights"][0]["replay_error_m"] < 1e-3
