@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcjax.commands.config import parse_log_entries, parse_vehicle
+from dcjax.commands.config import parse_grid_axis, parse_log_entries, parse_vehicle
 from dcjax.commands.outputs import (
     Progress,
     atomic_write,
@@ -30,7 +30,7 @@ from dcjax.commands.outputs import (
 from dcjax.errors import DcjaxError, check_keys, show
 from dcjax.model import crazyflie_pid as fw
 from dcjax.model.trajectory import SetpointTrack
-from dcjax.model.vehicle import Vehicle
+from dcjax.model.vehicle import Vehicle, scale_delays
 from dcjax.sim import runner
 from dcjax.sim.clock import SimConfig, capacities_for_all
 from dcjax.sim.closed_loop import stack
@@ -38,7 +38,11 @@ from dcjax.sim.firmware_trace import held, position_commands, simulated_pwm
 from dcjax.sim.validation import validate_crazyflie_pid
 from dcjax.sysid.replaylog import ReplayFlight, load_replay_flight
 
-TOP_KEYS = {"name", "vehicle", "controller", "gains", "format", "logs"}
+TOP_KEYS = {"name", "vehicle", "controller", "gains", "format", "logs", "whatif"}
+# What-if axes: each re-flies every flight with one plant change at each of its values.
+WHATIF_AXES = {"position_delay": "s added to Δ_f", "mixer_delay": "s added to Δ_η",
+               "delay_scale": "× Δ_f, Δ_η and 1/λ_η", "motor_time_constant": "s added to 1/λ_η"}
+GROWTH = 1.10                # "grows by 10 %"
 CONTROLLERS = ("crazyflie_pid",)
 MAX_LAG_S = 1.5              # the best time shift is searched over [0, MAX_LAG_S] s
 LAG_STEP_S = 0.01
@@ -53,6 +57,7 @@ class ReplaySpec:
     gains_source: str
     fmt: str
     flights: tuple
+    whatif: dict
     raw: dict
 
 
@@ -103,7 +108,26 @@ def parse_replay(raw: dict, name: str = "replay", config_dir: str = ".") -> Repl
     if not flights:
         raise DcjaxError("logs.flights is empty: give at least one flight log")
     return ReplaySpec(name=raw.get("name", name), vehicle_label=label, vehicle=vehicle,
-                      gains=gains, gains_source=source, fmt=fmt, flights=flights, raw=raw)
+                      gains=gains, gains_source=source, fmt=fmt, flights=flights,
+                      whatif=parse_whatif(raw.get("whatif", {})), raw=raw)
+
+
+def parse_whatif(table) -> dict:
+    """[whatif]: axes of WHATIF_AXES, each a list or {start, stop, num}; added delays and lags
+    >= 0, a delay scale > 0."""
+    if not isinstance(table, dict):
+        raise DcjaxError(f"[whatif] must be a table of axes {sorted(WHATIF_AXES)}, got "
+                         f"{show(table)}")
+    check_keys("[whatif]", table, set(WHATIF_AXES))
+    axes = {}
+    for axis, spec in table.items():
+        values = parse_grid_axis(f"whatif.{axis}", spec)
+        low = 0.0 if axis != "delay_scale" else np.nextafter(0.0, 1.0)
+        if np.any(values < low):
+            raise DcjaxError(f"whatif.{axis} must be {'> 0' if low else '>= 0'} "
+                             f"({WHATIF_AXES[axis]}), got {values.tolist()}")
+        axes[axis] = values
+    return axes
 
 
 def load_replay(path: str) -> ReplaySpec:
@@ -123,7 +147,8 @@ def setpoint_track(flight: ReplayFlight, n: int) -> SetpointTrack:
     edge = lambda x: np.concatenate([x, np.repeat(x[-1:], pad, axis=0)])  # noqa: E731
     return SetpointTrack(times=times, pos=edge(flight.setpoint), yaw=edge(flight.setpoint_yaw),
                          start_pos=flight.pos[0], start_vel=flight.vel[0],
-                         start_quat=flight.quat[0], start_omega=flight.gyro[0])
+                         start_quat=flight.quat[0], start_omega=flight.gyro[0],
+                         stop=np.asarray(last))
 
 
 # A replay more than this far from its setpoint has left the flight (a logged setpoint can
@@ -131,12 +156,24 @@ def setpoint_track(flight: ReplayFlight, n: int) -> SetpointTrack:
 DIVERGED_M = 5.0
 
 
-def sim_config(vehicle: Vehicle, seconds: float) -> SimConfig:
-    """float64, long enough for `seconds` in whole position ticks."""
-    ticks = math.ceil(seconds * vehicle.position_hz - 1e-9) + 1
-    return capacities_for_all([vehicle], SimConfig(duration=ticks / vehicle.position_hz,
-                                                   dtype="float64",
-                                                   divergence_bound=DIVERGED_M))
+def sim_config(vehicles: list[Vehicle], seconds: float) -> SimConfig:
+    """float64, long enough for `seconds` in whole position ticks, delay lines for every
+    vehicle."""
+    hz = vehicles[0].position_hz
+    ticks = math.ceil(seconds * hz - 1e-9) + 1
+    return capacities_for_all(vehicles, SimConfig(duration=ticks / hz, dtype="float64",
+                                                  divergence_bound=DIVERGED_M))
+
+
+def whatif_vehicle(vehicle: Vehicle, axis: str, value: float) -> Vehicle:
+    """The plant with one what-if change."""
+    if axis == "position_delay":
+        return dataclasses.replace(vehicle, position_delay=vehicle.position_delay + value)
+    if axis == "mixer_delay":
+        return dataclasses.replace(vehicle, mixer_delay=vehicle.mixer_delay + value)
+    if axis == "delay_scale":
+        return scale_delays(vehicle, value)
+    return dataclasses.replace(vehicle, motor_gain=1.0 / (1.0 / vehicle.motor_gain + value))
 
 
 def fly(spec: ReplaySpec, flights: list[ReplayFlight], vehicles=None):
@@ -146,10 +183,45 @@ def fly(spec: ReplaySpec, flights: list[ReplayFlight], vehicles=None):
     ctrls = [dataclasses.replace(spec.gains, vbat=jnp.asarray(float(np.mean(f.vbat))))
              for f in flights]
     vehicles = vehicles or [spec.vehicle] * len(flights)
-    config = sim_config(spec.vehicle, max(f.t[-1] - f.t[0] for f in flights))
+    config = sim_config(vehicles, max(f.t[-1] - f.t[0] for f in flights))
     metrics, trace = runner.run_batch(stack(vehicles), stack(ctrls), stack(tracks), config,
                                       trace=True)
     return config, ctrls, tracks, metrics, trace
+
+
+def run_whatif(spec: ReplaySpec, flights: list[ReplayFlight], tracks, ctrls) -> list[dict]:
+    """Every flight re-flown at every what-if point (one axis changed at a time) and unchanged,
+    in one batch: per flight and axis, the tracking RMSE (the closed loop's, against the held
+    setpoint over the segment) at each value, and the first value at which it grows by 10 %
+    and at which the flight diverges (None: not on the grid)."""
+    points = [(axis, float(v)) for axis, values in spec.whatif.items() for v in values]
+    cases = [(None, 0.0)] + points
+    vehicles = [spec.vehicle if axis is None else whatif_vehicle(spec.vehicle, axis, v)
+                for axis, v in cases]
+    config = sim_config(vehicles, max(f.t[-1] - f.t[0] for f in flights))
+    n = len(cases)
+    metrics = runner.run_batch(stack([v for _ in flights for v in vehicles]),
+                               stack([c for c in ctrls for _ in range(n)]),
+                               stack([tr for tr in tracks for _ in range(n)]), config)
+    rmse = np.asarray(metrics.rmse).reshape(len(flights), n)
+    diverged = np.asarray(metrics.diverged).reshape(len(flights), n)
+    out = []
+    for i in range(len(flights)):
+        base = rmse[i, 0]
+        record = {"unchanged_rmse_m": None if diverged[i, 0] else float(base), "axes": {}}
+        for axis, values in spec.whatif.items():
+            idx = [k + 1 for k, (a, _) in enumerate(points) if a == axis]
+            r, d = rmse[i, idx], diverged[i, idx]
+            grows = [float(v) for v, x, bad in zip(values, r, d)
+                     if bad or (not diverged[i, 0] and x >= GROWTH * base)]
+            record["axes"][axis] = {
+                "unit": WHATIF_AXES[axis], "values": [float(v) for v in values],
+                "rmse_m": [None if bad else float(x) for x, bad in zip(r, d)],
+                "diverged": [bool(b) for b in d],
+                "grows_10pct_at": grows[0] if grows else None,
+                "diverges_at": next((float(v) for v, bad in zip(values, d) if bad), None)}
+        out.append(record)
+    return out
 
 
 # ---- the metrics --------------------------------------------------------------------------------
@@ -243,6 +315,21 @@ def replay_table(records: list[dict]) -> str:
     return "\n".join([head, rule, *rows]) + "\n"
 
 
+def whatif_table(records: list[dict], axes: dict) -> str:
+    """Per flight and what-if axis: the first value at which the RMSE grows by 10 % and at
+    which the flight diverges ('—': not on the grid)."""
+    lines = ["| flight | axis | values | RMSE grows 10 % at | diverges at |", "|---|---|---|---|---|"]
+    fmt = lambda v: "—" if v is None else f"{v:g}"  # noqa: E731
+    for r in records:
+        if "whatif" not in r:
+            continue
+        for axis, a in r["whatif"]["axes"].items():
+            lines.append(f"| {r['log']} | {axis} ({a['unit']}) | "
+                         f"{', '.join(f'{v:g}' for v in a['values'])} | "
+                         f"{fmt(a['grows_10pct_at'])} | {fmt(a['diverges_at'])} |")
+    return "\n".join(lines) + "\n"
+
+
 def plot_flight(record: dict, out_file: str):
     from dcjax.commands.outputs import pyplot
 
@@ -289,6 +376,9 @@ def replay(spec: ReplaySpec, out_dir: str | None, progress: bool = True) -> dict
             records[f.path] = flight_record(spec, f, ctrls[i], tracks[i], one, config)
             at = float(metrics.diverged_at[i])
             records[f.path]["diverged_at_s"] = at if bool(metrics.diverged[i]) else None
+        if spec.whatif:
+            for f, w in zip(flown, run_whatif(spec, flown, tracks, ctrls)):
+                records[f.path]["whatif"] = w
     ordered = [records[f.path] if f.excluded is None else excluded_record(f) for f in flights]
     seconds = time.perf_counter() - started
     for r in ordered:
@@ -309,9 +399,11 @@ def replay(spec: ReplaySpec, out_dir: str | None, progress: bool = True) -> dict
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
         write_json(os.path.join(out_dir, "replay.json"), result)
-        atomic_write(os.path.join(out_dir, "replay.md"),
-                     f"# replay {spec.name}: {spec.vehicle_label}, crazyflie_pid\n\n"
-                     + replay_table(ordered))
+        text = (f"# replay {spec.name}: {spec.vehicle_label}, crazyflie_pid\n\n"
+                + replay_table(ordered))
+        if spec.whatif:
+            text += "\n## What if\n\n" + whatif_table(ordered, spec.whatif)
+        atomic_write(os.path.join(out_dir, "replay.md"), text)
         for r in ordered:
             if not r["excluded"]:
                 plot_flight(r, os.path.join(out_dir, f"{r['log']}.png"))

@@ -172,6 +172,8 @@ class SetpointTrack:
         pos: m, world, (N, 3); yaw: rad, (N,).
         start_pos, start_vel: m and m/s at t = 0, (3,); start_quat: (w, x, y, z), (4,);
         start_omega: body rates, rad/s, (3,).
+        stop: s, the flight's end: a rollout's tracking metrics count only t <= stop (a batch of
+            flights of different lengths runs for the longest).
     """
 
     times: jax.Array
@@ -181,6 +183,7 @@ class SetpointTrack:
     start_vel: jax.Array
     start_quat: jax.Array
     start_omega: jax.Array
+    stop: jax.Array
 
 
 jax.tree_util.register_dataclass(

@@ -372,6 +372,8 @@ def _simulate(vehicle: Vehicle, ctrl, traj: Trajectory, config: SimConfig,
         t = step.astype(dtype) * dt
         p_d = position(traj, t)
         sq = jnp.sum((body.pos - p_d) ** 2)
+        if isinstance(traj, SetpointTrack):      # a replayed flight ends at its stop
+            sq = jnp.where(t <= traj.stop + 0.5 * dt, sq, 0.0)
         bad = ~(sq <= bound_sq)        # also true for NaN
         diverged_at = jnp.where((c.diverged_at < 0) & bad, t, c.diverged_at)
         c = dataclasses.replace(c, body=body, eta=eta, motor_command=u_delayed,
@@ -414,7 +416,10 @@ def _simulate(vehicle: Vehicle, ctrl, traj: Trajectory, config: SimConfig,
 
     body = jax.checkpoint(position_tick) if config.checkpoint else position_tick
     carry, trace = jax.lax.scan(body, carry, length=loops.position_ticks)
-    rmse = jnp.sqrt(carry.sum_sq / loops.n_steps)
+    counted = loops.n_steps
+    if isinstance(traj, SetpointTrack):
+        counted = jnp.clip(jnp.floor(traj.stop / dt + 0.5), 1, loops.n_steps)
+    rmse = jnp.sqrt(carry.sum_sq / counted)
     metrics = Metrics(rmse=rmse, max_err=jnp.sqrt(carry.max_sq),
                       diverged=(carry.diverged_at >= 0) | ~jnp.isfinite(rmse),
                       diverged_at=carry.diverged_at)

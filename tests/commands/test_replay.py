@@ -36,7 +36,7 @@ def flown(tmp_path_factory):
                               yaw=jnp.zeros(600, F64), start_pos=jnp.asarray(sp[0]),
                               start_vel=jnp.zeros(3, F64),
                               start_quat=jnp.array([1.0, 0.0, 0.0, 0.0], F64),
-                              start_omega=jnp.zeros(3, F64))
+                              start_omega=jnp.zeros(3, F64), stop=jnp.asarray(5.99, F64))
         config = capacities_for_all([v], SimConfig(duration=6.0, dtype="float64",
                                                    divergence_bound=5.0))
         _, trace = jax.jit(rollout_trace, static_argnames="config")(v, ctrl, track,
@@ -162,3 +162,27 @@ def test_replay_runs_the_api_without_writing(flown):
     spec = parse_replay({"vehicle": str(plant), "logs": {"flights": [str(log)]}})
     result = replay(spec, None, progress=False)
     assert result["flights"][0]["replay_error_m"] < 1e-3
+
+
+def test_whatif_reflies_each_flight_at_every_point(flown):
+    """The unchanged plant and an added 0 ms give the same RMSE (the same rollout), and the
+    closed-loop RMSE over the segment equals the record's own to 1 % (1 kHz against 100 Hz
+    samples); an unknown axis is refused naming the allowed ones."""
+    folder, log, plant, _ = flown
+    spec = parse_replay({"vehicle": str(plant), "logs": {"flights": [str(log)]},
+                         "whatif": {"mixer_delay": [0.0, 0.03], "delay_scale": [1.0, 2.0]}})
+    (record,) = replay(spec, None, progress=False)["flights"]
+    w = record["whatif"]
+    md = w["axes"]["mixer_delay"]
+    assert md["rmse_m"][0] == pytest.approx(w["unchanged_rmse_m"], rel=1e-12)
+    assert w["axes"]["delay_scale"]["rmse_m"][0] == pytest.approx(w["unchanged_rmse_m"],
+                                                                  rel=1e-12)
+    assert w["unchanged_rmse_m"] == pytest.approx(record["predicted_rmse_m"], rel=0.01)
+    assert md["diverged"][1] or md["rmse_m"][1] != md["rmse_m"][0]
+    from dcjax.errors import DcjaxError
+    with pytest.raises(DcjaxError, match="unknown key.*position_lag|position_lag.*allowed"):
+        parse_replay({"vehicle": str(plant), "logs": {"flights": [str(log)]},
+                      "whatif": {"position_lag": [0.0]}})
+    with pytest.raises(DcjaxError, match="whatif.mixer_delay must be >= 0"):
+        parse_replay({"vehicle": str(plant), "logs": {"flights": [str(log)]},
+                      "whatif": {"mixer_delay": [-0.01]}})
