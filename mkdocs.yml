@@ -16,6 +16,7 @@ nav:
       - tune: tune.md
       - margin: margin.md
       - identify: identify.md
+      - replay: replay.md
       - vehicle files: vehicles.md
       - config vocabulary: config.md
   - Python API: api.md
