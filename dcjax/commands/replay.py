@@ -239,7 +239,7 @@ def best_lag(t, setpoint, pos) -> float:
     for lag in lags:
         keep = t - lag >= t[0]
         errs.append(rms(pos[keep] - held(t, setpoint, t[keep] - lag)))
-    return float(lags[int(np.argmin(errs))])
+    return round(float(lags[int(np.argmin(errs))]), 6)
 
 
 def sampled(trace_t, values, t):

@@ -35,6 +35,7 @@ estimator (the loops see the true state).
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 
 import jax
@@ -42,7 +43,7 @@ import jax.numpy as jnp
 
 from dcjax.errors import DcjaxError
 from dcjax.model.pwm import COMMAND_MAPS, DEFAULT_VBAT_REF
-from dcjax.model.vehicle import Vehicle, max_rotor_thrust
+from dcjax.model.vehicle import GRAVITY, Vehicle, max_rotor_thrust
 
 UINT16_MAX = 65535.0
 INT16_MAX = 32767.0
@@ -159,8 +160,6 @@ def crazyflie_pid(dtype=jnp.float32, **overrides) -> CrazyfliePid:
 
 def with_parameters(ctrl: CrazyfliePid, params: dict) -> CrazyfliePid:
     """ctrl with firmware-named parameters set ({"posCtlPid.xKp": 2.5, ...})."""
-    import difflib
-
     fields = {}
     for name, value in params.items():
         if name not in PARAMETERS:
@@ -380,7 +379,7 @@ def pwm_rotor_thrusts(vehicle: Vehicle, ctrl: CrazyfliePid, pwm):
 def hover_counts(vehicle: Vehicle, ctrl: CrazyfliePid):
     """The thrust counts (before the mix) at which the plant's four rotors carry its weight:
     the inverse of compensation and map, solved by bisection on [0, 65535]."""
-    weight = vehicle.mass * 9.81
+    weight = vehicle.mass * GRAVITY
 
     def total(counts):
         pwm = battery_compensated(ctrl, jnp.full(4, counts))
