@@ -58,6 +58,8 @@ HEAVIEST_FIRST = (
     "sysid/test_fit.py",               # 62
     "commands/test_identify.py",       # 58
     "sim/test_delays.py",              # 42
+    "model/test_crazyflie_pid.py",     # 40
+    "commands/test_replay.py",         # 20
     "commands/test_fuzz.py",           # 37
     "commands/test_margin.py",         # 35
     "commands/test_reproduce.py",      # 25

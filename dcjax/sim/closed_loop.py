@@ -316,10 +316,10 @@ class FirmwareLaw:
 
 def firmware_setup(vehicle: Vehicle, ctrl: CrazyfliePid, traj: Trajectory, config: SimConfig,
                    loops, consts: Constants) -> Carry:
-    """The firmware cascade's start: on the reference (as the chapter's; a `SetpointTrack` at
-    its logged start state), level packets at the
-    thrust counts that hover the plant, and the z-velocity integrator already holding that
-    thrust above thrustBase (as it does in a steady flight); every other integrator at 0."""
+    """The firmware cascade's start: on the reference, as the chapter's (a `SetpointTrack` at
+    its logged start state); level packets at the thrust counts that hover the plant; the
+    z-velocity integrator already holding that thrust above thrustBase, as in a steady flight;
+    every other integrator at 0."""
     dtype = config.jnp_dtype
     zero = jnp.zeros((), dtype)
     if isinstance(traj, SetpointTrack):         # a replayed flight starts where it was

@@ -192,7 +192,7 @@ def test_a_slow_circle_lags_as_the_linear_cascade_predicts():
     v = plant()
     traj = circle(radius=0.5, period=8.0, altitude=1.0, dtype=F64)
     _, tr = jax.jit(rollout_trace, static_argnames="config")(v, ctrl(), traj,
-                                                             config=_config(24.0, [v]))
+                                                             config=_config(16.0, [v]))
     err = np.linalg.norm(np.asarray(tr.pos - tr.pos_d)[-8000:, :2], axis=1)
     w = 2.0 * np.pi / 8.0
     s = 1j * w
