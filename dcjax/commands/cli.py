@@ -124,7 +124,8 @@ def _cmd_replay(args) -> int:
     from dcjax.commands.replay import run_replay_file
 
     jax.config.update("jax_enable_x64", True)   # replay runs in float64, as identify
-    run_replay_file(args.config, out_dir=args.out, progress=not args.no_progress)
+    run_replay_file(args.config, out_dir=args.out, progress=not args.no_progress,
+                    max_memory_gb=args.max_memory_gb)
     return 0
 
 

@@ -27,6 +27,7 @@ from dcjax.commands.outputs import (
     read_toml,
     write_json,
 )
+from dcjax.commands.sizing import DEFAULT_MAX_MEMORY_GB, Size, check_size, forward_size
 from dcjax.errors import DcjaxError, check_keys, show
 from dcjax.model import crazyflie_pid as fw
 from dcjax.model.trajectory import SetpointTrack
@@ -360,12 +361,26 @@ def plot_flight(record: dict, out_file: str):
     plt.close(fig)
 
 
-def replay(spec: ReplaySpec, out_dir: str | None, progress: bool = True) -> dict:
+def replay_size(spec: ReplaySpec, flights: list[ReplayFlight]) -> Size:
+    """The replay's rollouts (a traced one per flight, and a forward one per flight and what-if
+    point) and their memory, counted before anything is flown."""
+    seconds = max(f.t[-1] - f.t[0] for f in flights)
+    steps = int(round(seconds / SimConfig().dt)) + 1
+    n = len(flights)
+    points = 1 + sum(len(v) for v in spec.whatif.values()) if spec.whatif else 0
+    size = forward_size(n, n, "float64", trace_steps=steps)
+    return size + forward_size(n * points, n * points, "float64") if points else size
+
+
+def replay(spec: ReplaySpec, out_dir: str | None, progress: bool = True,
+           max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> dict:
     """Re-fly every flight; write replay.json, replay.md and the plots when out_dir."""
     say = Progress(progress).say
     started = time.perf_counter()
     flights = [load_replay_flight(e.path, spec.fmt, e.start, e.stop) for e in spec.flights]
     flown = [f for f in flights if f.excluded is None]
+    if flown:
+        check_size(f"the replay {spec.name!r}", replay_size(spec, flown), max_memory_gb)
     say(f"replay {spec.name}: {len(flown)} of {len(flights)} flights on {spec.vehicle_label} "
         f"with crazyflie_pid ({spec.gains_source})")
     records = {}
@@ -411,6 +426,7 @@ def replay(spec: ReplaySpec, out_dir: str | None, progress: bool = True) -> dict
     return result
 
 
-def run_replay_file(path: str, out_dir: str | None = None, progress: bool = True) -> dict:
+def run_replay_file(path: str, out_dir: str | None = None, progress: bool = True,
+                    max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> dict:
     spec = load_replay(path)
-    return replay(spec, out_dir or os.path.join("results", spec.name), progress)
+    return replay(spec, out_dir or os.path.join("results", spec.name), progress, max_memory_gb)

@@ -186,3 +186,12 @@ def test_whatif_reflies_each_flight_at_every_point(flown):
     with pytest.raises(DcjaxError, match="whatif.mixer_delay must be >= 0"):
         parse_replay({"vehicle": str(plant), "logs": {"flights": [str(log)]},
                       "whatif": {"mixer_delay": [-0.01]}})
+
+
+def test_a_replay_over_the_memory_limit_is_refused_before_flying(flown, tmp_path, capsys):
+    folder, log, plant, _ = flown
+    cfg = _config(tmp_path, log, plant)
+    assert main(["--max-memory-gb", "0.001", "replay", str(cfg), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "makes 1 rollouts, an estimated" in err[0], err
+    assert "--max-memory-gb" in err[0]
