@@ -177,13 +177,13 @@ def whatif_vehicle(vehicle: Vehicle, axis: str, value: float) -> Vehicle:
     return dataclasses.replace(vehicle, motor_gain=1.0 / (1.0 / vehicle.motor_gain + value))
 
 
-def fly(spec: ReplaySpec, flights: list[ReplayFlight], vehicles=None):
+def fly(spec: ReplaySpec, flights: list[ReplayFlight]):
     """Every flight re-flown in one batch: (config, ctrls, tracks, metrics, traces; NumPy)."""
     n = max(f.t.shape[0] for f in flights)
     tracks = [setpoint_track(f, n) for f in flights]
     ctrls = [dataclasses.replace(spec.gains, vbat=jnp.asarray(float(np.mean(f.vbat))))
              for f in flights]
-    vehicles = vehicles or [spec.vehicle] * len(flights)
+    vehicles = [spec.vehicle] * len(flights)
     config = sim_config(vehicles, max(f.t[-1] - f.t[0] for f in flights))
     metrics, trace = runner.run_batch(stack(vehicles), stack(ctrls), stack(tracks), config,
                                       trace=True)

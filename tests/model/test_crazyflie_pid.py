@@ -210,7 +210,8 @@ def test_a_vmapped_batch_equals_single_rollouts_and_gradients_match_finite_diffe
     config = _config(2.0, [v])
     ctrls = [ctrl(), ctrl(pos_kp=[2.5, 2.5, 2.0]), ctrl(vel_kp=[20.0, 20.0, 25.0])]
     batch = rollout_batch(stack([v] * 3), stack(ctrls), stack([traj] * 3), config)
-    singles = [float(rollout(v, c, traj, config).rmse) for c in ctrls]
+    single = jax.jit(rollout, static_argnames="config")
+    singles = [float(single(v, c, traj, config=config).rmse) for c in ctrls]
     np.testing.assert_allclose(np.asarray(batch.rmse), singles, rtol=1e-10)
     assert len(set(np.round(singles, 6))) == 3
 
@@ -221,6 +222,7 @@ def test_a_vmapped_batch_equals_single_rollouts_and_gradients_match_finite_diffe
     # returns NaN (at XLA's default level it equals this gradient to 1e-15)
     grad = float(jax.grad(rmse_at)(2.0))
     h = 1e-4
-    fd = (float(rmse_at(2.0 + h)) - float(rmse_at(2.0 - h))) / (2.0 * h)
+    at = jax.jit(rmse_at)
+    fd = (float(at(2.0 + h)) - float(at(2.0 - h))) / (2.0 * h)
     assert grad == pytest.approx(fd, rel=1e-4)
     assert grad < 0                              # a stiffer position loop lags less
