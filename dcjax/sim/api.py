@@ -58,13 +58,18 @@ def _validate(vehicle, ctrl, traj, config):
         raise DcjaxError(f"trajectory must be a dcjax.Trajectory, got {type(traj).__name__}")
     if not isinstance(config, SimConfig):
         raise DcjaxError(f"config must be a dcjax.SimConfig, got {type(config).__name__}")
+    _validate_values(vehicle, ctrl, traj)
+    check_delays(vehicle, config)          # also refuses loop rates that are not whole ticks
+
+
+def _validate_values(vehicle, ctrl, traj):
+    """The values of a (possibly stacked) vehicle, controller of either kind and trajectory."""
     validate_vehicle(vehicle)
     if isinstance(ctrl, CrazyfliePid):
         validate_crazyflie_pid(ctrl, vehicle.position_hz)
     else:
         validate_controller(ctrl)
     validate_trajectory(traj)
-    check_delays(vehicle, config)          # also refuses loop rates that are not whole ticks
 
 
 def simulate(vehicle: Vehicle, ctrl: Controller | CrazyfliePid, traj: Trajectory,
@@ -93,11 +98,6 @@ def rollout_batch(vehicles: Vehicle, ctrls: Controller | CrazyfliePid, trajs: Tr
     local device; any batch size). Changing any leaf's values never recompiles; only a new
     batch size or static structure does. Returns `Metrics` of NumPy arrays.
     """
-    validate_vehicle(vehicles)
-    if isinstance(ctrls, CrazyfliePid):
-        validate_crazyflie_pid(ctrls, vehicles.position_hz)
-    else:
-        validate_controller(ctrls)
-    validate_trajectory(trajs)
+    _validate_values(vehicles, ctrls, trajs)
     return runner.run_batch(vehicles, ctrls, trajs, config, devices=devices,
                             chunk_size=chunk_size)
