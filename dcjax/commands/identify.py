@@ -30,7 +30,6 @@ from dcjax.sysid.fit import (
     UNITS,
     Fit,
     IdentifySpec,
-    LogEntry,
     estimates,
     fit_logs,
     fmt_estimate,
