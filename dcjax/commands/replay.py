@@ -123,9 +123,9 @@ def parse_whatif(table) -> dict:
     axes = {}
     for axis, spec in table.items():
         values = parse_grid_axis(f"whatif.{axis}", spec)
-        low = 0.0 if axis != "delay_scale" else np.nextafter(0.0, 1.0)
-        if np.any(values < low):
-            raise DcjaxError(f"whatif.{axis} must be {'> 0' if low else '>= 0'} "
+        scale = axis == "delay_scale"
+        if np.any(values <= 0) if scale else np.any(values < 0):
+            raise DcjaxError(f"whatif.{axis} must be {'> 0' if scale else '>= 0'} "
                              f"({WHATIF_AXES[axis]}), got {values.tolist()}")
         axes[axis] = values
     return axes

@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 
 from dcjax.errors import DcjaxError
-from dcjax.model.pwm import COMMAND_MAPS, DEFAULT_VBAT_REF
+from dcjax.model.pwm import COMMAND_MAPS, DEFAULT_VBAT_REF, butterworth2_prewarped
 from dcjax.model.vehicle import GRAVITY, Vehicle, max_rotor_thrust
 
 UINT16_MAX = 65535.0
@@ -203,13 +203,10 @@ def lpf2p_coefficients(cutoff_hz, rate_hz):
     """lpf2p's (b0, b1, b2, a1, a2) per axis (arrays); a cut-off of 0 passes the signal."""
     cutoff = jnp.asarray(cutoff_hz)
     on = cutoff > 0
-    k = jnp.tan(jnp.pi * jnp.where(on, cutoff, 1.0) / rate_hz)
-    c = 1.0 + jnp.sqrt(2.0) * k + k * k
-    b0 = k * k / c
-    a1 = 2.0 * (k * k - 1.0) / c
-    a2 = (1.0 - jnp.sqrt(2.0) * k + k * k) / c
+    (b0, b1, b2), (a1, a2) = butterworth2_prewarped(
+        jnp.tan(jnp.pi * jnp.where(on, cutoff, 1.0) / rate_hz))
     one, zero = jnp.ones_like(b0), jnp.zeros_like(b0)
-    return (jnp.where(on, b0, one), jnp.where(on, 2.0 * b0, zero), jnp.where(on, b0, zero),
+    return (jnp.where(on, b0, one), jnp.where(on, b1, zero), jnp.where(on, b2, zero),
             jnp.where(on, a1, zero), jnp.where(on, a2, zero))
 
 
@@ -397,11 +394,10 @@ def hover_counts(vehicle: Vehicle, ctrl: CrazyfliePid):
 
 
 
-def initial_position_state(vehicle: Vehicle, ctrl: CrazyfliePid) -> PositionLoopState:
+def initial_position_state(ctrl: CrazyfliePid, hover) -> PositionLoopState:
     """The position loop's memory in a steady hover: the z-velocity integrator holding the
-    thrust counts that hover the plant above thrustBase; every other term at 0."""
+    thrust counts `hover` (`hover_counts`) above thrustBase; every other term at 0."""
     dtype = ctrl.thrust_base.dtype
-    hover = hover_counts(vehicle, ctrl)
     ki_z = ctrl.vel_ki[2]
     integ_z = jnp.where(ki_z > 0, (hover - ctrl.thrust_base)
                         / (THRUST_SCALE * jnp.where(ki_z > 0, ki_z, 1.0)), 0.0)

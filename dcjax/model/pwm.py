@@ -48,7 +48,13 @@ def butterworth2(cutoff_hz: float, dt: float):
     if not 0.0 < cutoff_hz < 0.5 / dt:
         raise DcjaxError(f"a sensor low-pass at {cutoff_hz:g} Hz must lie in (0, {0.5 / dt:g}) "
                          f"Hz, below the Nyquist frequency of the grid at dt = {dt:g} s")
-    k = np.tan(np.pi * cutoff_hz * dt)
-    c = 1.0 + np.sqrt(2.0) * k + k * k
+    return butterworth2_prewarped(np.tan(np.pi * cutoff_hz * dt))
+
+
+def butterworth2_prewarped(k):
+    """`butterworth2`'s (b, a) from the pre-warped cut-off K = tan(π fc dt): plain arithmetic, so
+    K may be a NumPy or a JAX array (the firmware controller's traced cut-offs)."""
+    root2 = 2.0 ** 0.5
+    c = 1.0 + root2 * k + k * k
     b0 = k * k / c
-    return (b0, 2.0 * b0, b0), (2.0 * (k * k - 1.0) / c, (1.0 - np.sqrt(2.0) * k + k * k) / c)
+    return (b0, 2.0 * b0, b0), (2.0 * (k * k - 1.0) / c, (1.0 - root2 * k + k * k) / c)

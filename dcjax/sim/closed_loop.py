@@ -335,7 +335,7 @@ def firmware_setup(vehicle: Vehicle, ctrl: CrazyfliePid, traj: Trajectory, confi
     history_eta = jnp.tile(u0, (config.mixer_delay_capacity, 1))
     return _initial_carry(
         config, loops, consts, body0, u0, history_f, history_eta,
-        position_state=initial_position_state(vehicle, ctrl),
+        position_state=initial_position_state(ctrl, hover),
         rate_state=pid_zero(3, dtype), mixer_state=(), attitude_state=pid_zero(3, dtype),
         command=jnp.stack([zero, zero, zero, hover]))
 

@@ -56,6 +56,6 @@ def position_commands(vehicle: Vehicle, ctrl, track: SetpointTrack, trace, confi
                                           vehicle.position_hz)
         return state, out
 
-    _, outs = jax.lax.scan(step, fw.initial_position_state(vehicle, ctrl),
+    _, outs = jax.lax.scan(step, fw.initial_position_state(ctrl, fw.hover_counts(vehicle, ctrl)),
                            tuple(jnp.asarray(x) for x in (setpoint, pos, vel, quat)))
     return t, np.asarray(outs)

@@ -191,9 +191,7 @@ def write_replay_log(path: str, vehicle: Vehicle, ctrl, track, trace, config: Si
 
     pos, vel = state_at(tr.pos, track.start_pos), state_at(tr.vel, track.start_vel)
     quat, omega = state_at(tr.quat, track.start_quat), state_at(tr.omega_b, track.start_omega)
-    hover = simulated_pwm(vehicle, ctrl, tr.command[:1])
-    pwm = np.where(np.rint(times / dt)[:, None] < 1, hover,
-                   simulated_pwm(vehicle, ctrl, state_at(tr.command, tr.command[0])))
+    pwm = simulated_pwm(vehicle, ctrl, state_at(tr.command, tr.command[0]))
     tick_t, commands = position_commands(vehicle, ctrl, track, trace, config)
     cmd = held(tick_t, commands, times)
     g = int(round(ground_s * 100.0))

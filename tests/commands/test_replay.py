@@ -3,6 +3,7 @@ NanoBench log, replayed) and bad input refused with one error line."""
 
 import csv
 import json
+import re
 
 import jax
 import jax.numpy as jnp
@@ -123,7 +124,6 @@ def test_bad_logs_get_one_error_line(flown, tmp_path, capsys, change, message):
     assert main(["replay", str(cfg), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("dcjax: error: "), err
-    import re
     assert re.search(message, err[0]), err[0]
 
 
