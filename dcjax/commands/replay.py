@@ -35,7 +35,12 @@ from dcjax.model.vehicle import Vehicle, scale_delays
 from dcjax.sim import runner
 from dcjax.sim.clock import SimConfig, capacities_for_all
 from dcjax.sim.closed_loop import stack
-from dcjax.sim.firmware_trace import held, position_commands, simulated_pwm
+from dcjax.sim.firmware_trace import (
+    held,
+    logged_position_loops,
+    position_commands,
+    simulated_pwm,
+)
 from dcjax.sim.validation import validate_crazyflie_pid
 from dcjax.sysid.replaylog import ReplayFlight, load_replay_flight
 
@@ -138,9 +143,10 @@ def load_replay(path: str) -> ReplaySpec:
 
 # ---- the batch ----------------------------------------------------------------------------------
 
-def setpoint_track(flight: ReplayFlight, n: int) -> SetpointTrack:
+def setpoint_track(flight: ReplayFlight, n: int, position_integral) -> SetpointTrack:
     """The flight's setpoint from its segment's start (t = 0), padded to n samples by holding
-    the last, and its logged start state (Vicon pose and velocity, gyro rates)."""
+    the last, and its logged start state (Vicon pose and velocity, gyro rates; the position
+    PIDs' integrals as `start_memories` finds them)."""
     times = flight.t - flight.t[0]
     pad = n - times.shape[0]
     last = times[-1]
@@ -149,7 +155,8 @@ def setpoint_track(flight: ReplayFlight, n: int) -> SetpointTrack:
     return SetpointTrack(times=times, pos=edge(flight.setpoint), yaw=edge(flight.setpoint_yaw),
                          start_pos=flight.pos[0], start_vel=flight.vel[0],
                          start_quat=flight.quat[0], start_omega=flight.gyro[0],
-                         stop=np.asarray(last))
+                         stop=np.asarray(last),
+                         start_position_integral=np.asarray(position_integral))
 
 
 # A replay more than this far from its setpoint has left the flight (a logged setpoint can
@@ -177,17 +184,42 @@ def whatif_vehicle(vehicle: Vehicle, axis: str, value: float) -> Vehicle:
     return dataclasses.replace(vehicle, motor_gain=1.0 / (1.0 / vehicle.motor_gain + value))
 
 
+def start_memories(spec: ReplaySpec, flights: list[ReplayFlight]) -> list[dict]:
+    """The position loop's memory at each segment's start: the loop flown on the logged
+    estimate and setpoint from its last reset (`firmware_trace.logged_position_loops`). Its
+    integrals carry what the flight had built up before the segment (as a take-off's overshoot,
+    still being worked off); they count position error alone, so they carry over to any plant.
+    The velocity integrators, which hold what the plant needs (its hover thrust, its trims),
+    start at the plant's own hover instead. Also: how closely the recomputed loop matches the
+    logged commands over the history, a check of the loop and of the reconstruction."""
+    loops = logged_position_loops(spec.gains, [f.history for f in flights],
+                                  [f.t[0] for f in flights], spec.vehicle.position_hz)
+    records = []
+    for f, (state, ticks, commands) in zip(flights, loops):
+        record = {"from_s": float(f.history.t[0]) if len(ticks) else float(f.t[0]),
+                  "position_integral": [float(x) for x in np.asarray(state.pos.integ)],
+                  "attitude_cmd_rmse_deg": None, "thrust_cmd_rmse": None}
+        if len(ticks):
+            logged = held(f.history.t, f.history.commands, ticks)
+            record["attitude_cmd_rmse_deg"] = rms((commands[:, :2] - logged[:, :2]).ravel())
+            record["thrust_cmd_rmse"] = rms(commands[:, 2] - logged[:, 2])
+        records.append(record)
+    return records
+
+
 def fly(spec: ReplaySpec, flights: list[ReplayFlight]):
-    """Every flight re-flown in one batch: (config, ctrls, tracks, metrics, traces; NumPy)."""
+    """Every flight re-flown in one batch: (config, ctrls, tracks, memories, metrics, traces;
+    NumPy)."""
     n = max(f.t.shape[0] for f in flights)
-    tracks = [setpoint_track(f, n) for f in flights]
     ctrls = [dataclasses.replace(spec.gains, vbat=jnp.asarray(float(np.mean(f.vbat))))
              for f in flights]
+    memories = start_memories(spec, flights)
+    tracks = [setpoint_track(f, n, m["position_integral"]) for f, m in zip(flights, memories)]
     vehicles = [spec.vehicle] * len(flights)
     config = sim_config(vehicles, max(f.t[-1] - f.t[0] for f in flights))
     metrics, trace = runner.run_batch(stack(vehicles), stack(ctrls), stack(tracks), config,
                                       trace=True)
-    return config, ctrls, tracks, metrics, trace
+    return config, ctrls, tracks, memories, metrics, trace
 
 
 def run_whatif(spec: ReplaySpec, flights: list[ReplayFlight], tracks, ctrls) -> list[dict]:
@@ -286,7 +318,7 @@ def excluded_record(flight: ReplayFlight) -> dict:
             "measured_rmse_m": None, "predicted_rmse_m": None, "ratio": None,
             "replay_error_m": None, "measured_lag_s": None, "predicted_lag_s": None,
             "pwm_nrmse": None, "attitude_cmd_rmse_deg": None, "thrust_cmd_nrmse": None,
-            "diverged_at_s": None, "excluded": flight.excluded}
+            "diverged_at_s": None, "start_memory": None, "excluded": flight.excluded}
 
 
 # ---- outputs ------------------------------------------------------------------------------------
@@ -385,10 +417,11 @@ def replay(spec: ReplaySpec, out_dir: str | None, progress: bool = True,
         f"with crazyflie_pid ({spec.gains_source})")
     records = {}
     if flown:
-        config, ctrls, tracks, metrics, trace = fly(spec, flown)
+        config, ctrls, tracks, memories, metrics, trace = fly(spec, flown)
         for i, f in enumerate(flown):
             one = jax.tree.map(lambda x, i=i: x[i], trace)
             records[f.path] = flight_record(spec, f, ctrls[i], tracks[i], one, config)
+            records[f.path]["start_memory"] = memories[i]
             at = float(metrics.diverged_at[i])
             records[f.path]["diverged_at_s"] = at if bool(metrics.diverged[i]) else None
         if spec.whatif:

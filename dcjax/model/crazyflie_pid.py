@@ -393,14 +393,17 @@ def hover_counts(vehicle: Vehicle, ctrl: CrazyfliePid):
     return 0.5 * (lo + hi)
 
 
-
-def initial_position_state(ctrl: CrazyfliePid, hover) -> PositionLoopState:
+def initial_position_state(ctrl: CrazyfliePid, hover, position_integral=None
+                           ) -> PositionLoopState:
     """The position loop's memory in a steady hover: the z-velocity integrator holding the
-    thrust counts `hover` (`hover_counts`) above thrustBase; every other term at 0."""
+    thrust counts `hover` (`hover_counts`) above thrustBase; the position PIDs' integrals at
+    `position_integral` (m·s, body-yaw frame, (3,); None: 0); every other term at 0."""
     dtype = ctrl.thrust_base.dtype
     ki_z = ctrl.vel_ki[2]
     integ_z = jnp.where(ki_z > 0, (hover - ctrl.thrust_base)
                         / (THRUST_SCALE * jnp.where(ki_z > 0, ki_z, 1.0)), 0.0)
-    vel = pid_zero(3, dtype)
-    return PositionLoopState(pos=pid_zero(3, dtype),
+    vel, pos = pid_zero(3, dtype), pid_zero(3, dtype)
+    if position_integral is not None:
+        pos = dataclasses.replace(pos, integ=jnp.asarray(position_integral, dtype))
+    return PositionLoopState(pos=pos,
                              vel=dataclasses.replace(vel, integ=vel.integ.at[2].set(integ_z)))

@@ -174,6 +174,9 @@ class SetpointTrack:
         start_omega: body rates, rad/s, (3,).
         stop: s, the flight's end: a rollout's tracking metrics count only t <= stop (a batch of
             flights of different lengths runs for the longest).
+        start_position_integral: the firmware position PIDs' integrals at t = 0 (m·s, body-yaw
+            frame, (3,)), as the logged flight held them: `crazyflie_pid` starts from them (its
+            velocity integrators at the plant's hover); the chapter's controllers ignore them.
     """
 
     times: jax.Array
@@ -184,6 +187,7 @@ class SetpointTrack:
     start_quat: jax.Array
     start_omega: jax.Array
     stop: jax.Array
+    start_position_integral: jax.Array
 
 
 jax.tree_util.register_dataclass(

@@ -317,14 +317,16 @@ class FirmwareLaw:
 def firmware_setup(vehicle: Vehicle, ctrl: CrazyfliePid, traj: Trajectory, config: SimConfig,
                    loops, consts: Constants) -> Carry:
     """The firmware cascade's start: on the reference, as the chapter's (a `SetpointTrack` at
-    its logged start state); level packets at the thrust counts that hover the plant; the
-    z-velocity integrator already holding that thrust above thrustBase, as in a steady flight;
-    every other integrator at 0."""
+    its logged start state, its position integrators as the log held them); level packets at
+    the thrust counts that hover the plant; the z-velocity integrator already holding that
+    thrust above thrustBase, as in a steady flight; every other integrator at 0."""
     dtype = config.jnp_dtype
     zero = jnp.zeros((), dtype)
+    position_integral = None
     if isinstance(traj, SetpointTrack):         # a replayed flight starts where it was
         body0 = RigidBodyState(pos=traj.start_pos, vel=traj.start_vel, quat=traj.start_quat,
                                omega_b=traj.start_omega)
+        position_integral = traj.start_position_integral
     else:
         body0 = reference_body_state(traj, zero)
     hover = hover_counts(vehicle, ctrl)
@@ -335,7 +337,7 @@ def firmware_setup(vehicle: Vehicle, ctrl: CrazyfliePid, traj: Trajectory, confi
     history_eta = jnp.tile(u0, (config.mixer_delay_capacity, 1))
     return _initial_carry(
         config, loops, consts, body0, u0, history_f, history_eta,
-        position_state=initial_position_state(ctrl, hover),
+        position_state=initial_position_state(ctrl, hover, position_integral),
         rate_state=pid_zero(3, dtype), mixer_state=(), attitude_state=pid_zero(3, dtype),
         command=jnp.stack([zero, zero, zero, hover]))
 

@@ -1,8 +1,11 @@
-"""What the Crazyflie firmware's loops commanded along a simulated flight, in its own units:
-the motor PWM and the position loop's attitude and thrust commands, recomputed from a trace
-(the loops are deterministic), as a flight log records them (docs/replay.md)."""
+"""The Crazyflie firmware's loops recomputed (they are deterministic), in its own units: what they
+commanded along a simulated flight (the motor PWM, the position loop's attitude and thrust
+commands), as a flight log records them, and the position loop's memory at a logged segment's
+start, from the log's history (docs/replay.md)."""
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -56,6 +59,48 @@ def position_commands(vehicle: Vehicle, ctrl, track: SetpointTrack, trace, confi
                                           vehicle.position_hz)
         return state, out
 
-    _, outs = jax.lax.scan(step, fw.initial_position_state(ctrl, fw.hover_counts(vehicle, ctrl)),
-                           tuple(jnp.asarray(x) for x in (setpoint, pos, vel, quat)))
+    start = fw.initial_position_state(ctrl, fw.hover_counts(vehicle, ctrl),
+                                      track.start_position_integral)
+    _, outs = jax.lax.scan(step, start, tuple(jnp.asarray(x) for x in (setpoint, pos, vel, quat)))
     return t, np.asarray(outs)
+
+
+def logged_position_loops(ctrl, histories, untils, rate_hz: float):
+    """The position loop flown on logs' histories (`replaylog.LoopHistory`, one per flight):
+    from its reset (every PID at 0, as controller_pid.c leaves them at a thrust command of 0) at
+    its ticks from each history's first row to its `until` (s, the segment's start), on the
+    logged onboard estimate and setpoint held from row to row. All flights run in one batch,
+    the shorter ones first fed ticks without error (setpoint = estimate, at rest), which keep a
+    reset loop reset. Returns per flight: the loop's state at `until` (`PositionLoopState`), the
+    tick times and the loop's (roll°, legacy pitch°, thrust counts) there."""
+    ticks = [h.t[0] + np.arange(0.0, u - h.t[0] - 1e-9, 1.0 / rate_hz) if h.t.shape[0]
+             else np.zeros(0) for h, u in zip(histories, untils)]
+    length = max(max(len(t) for t in ticks), 1)
+
+    def padded(h, t):
+        rows = [held(h.t, x, t) for x in (h.setpoint, h.estimate, h.estimate_vel,
+                                          h.estimate_yaw)] if len(t) else [
+            np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)]
+        pad = length - len(t)
+        return [np.concatenate([np.zeros((pad,) + x.shape[1:]), x]) for x in rows]
+
+    inputs = [np.stack(x) for x in zip(*(padded(h, t) for h, t in zip(histories, ticks)))]
+    dtype = ctrl.thrust_base.dtype
+    states, outs = _position_loops(ctrl, *(jnp.asarray(x, dtype) for x in inputs),
+                                   rate_hz=rate_hz)
+    return [(jax.tree.map(lambda x, i=i: x[i], states), t, np.asarray(outs[i, length - len(t):]))
+            for i, t in enumerate(ticks)]
+
+
+@functools.partial(jax.jit, static_argnames="rate_hz")
+def _position_loops(ctrl, setpoint, pos, vel, yaw, rate_hz):
+    dtype = ctrl.thrust_base.dtype
+    zero = fw.PositionLoopState(pos=fw.pid_zero(3, dtype), vel=fw.pid_zero(3, dtype))
+
+    def flight(sp, p, v, y):
+        def step(state, x):
+            out, state = fw.position_velocity(ctrl, *x, state, rate_hz)
+            return state, out
+        return jax.lax.scan(step, zero, (sp, p, v, y))
+
+    return jax.vmap(flight)(setpoint, pos, vel, yaw)

@@ -21,6 +21,8 @@ SETPOINT = ("sp_ctrltarget_x", "sp_ctrltarget_y", "sp_ctrltarget_z")   # ctrltar
 SETPOINT_YAW = "sp_ctrltarget_yaw"                                      # ctrltarget.yaw, deg
 VELOCITY = ("vx", "vy", "vz")                                           # Vicon, m/s, world
 ESTIMATE = ("est_stateEstimate_x", "est_stateEstimate_y", "est_stateEstimate_z")
+ESTIMATE_VELOCITY = ("est_stateEstimate_vx", "est_stateEstimate_vy", "est_stateEstimate_vz")
+ESTIMATE_YAW = "att_stateEstimate_yaw"                                  # deg
 # controller.roll / .pitch: the attitude the position loop asks (deg, pitch in the firmware's
 # inverted sign); controller.cmd_thrust: the thrust command in counts (controller_pid.c)
 COMMANDS = ("pid_controller_roll", "pid_controller_pitch", "pid_controller_cmd_thrust")
@@ -32,6 +34,29 @@ BRIDGE_S = 1.0               # pauses shorter than this do not end the segment
 MIN_SEGMENT_S = 2.0
 ESTIMATE_LIMIT_M = 1.0       # onboard estimate and Vicon further apart than this: excluded
 AIRBORNE_M = 0.2             # above the first row's height: the vehicle flies
+# A thrust command of 0 on more than this share of the segment's rows with all motors running:
+# the PID cascade (which resets itself at a thrust command of 0) did not fly or log them.
+UNLOGGED_SHARE = 0.5
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopHistory:
+    """What the position loop saw and commanded from its last reset to the segment's start:
+    controller_pid.c resets every PID while its thrust command is 0, so the rows after the last
+    such row before the segment hold all the loop's memory (SI units and degrees, NumPy).
+
+    Attributes:
+        t (M,) s from the log's first row; setpoint (M, 3) m; estimate, estimate_vel (M, 3) the
+        onboard estimate, m and m/s, world; estimate_yaw (M,) deg; commands (M, 3) the logged
+        roll, pitch (deg) and thrust (counts). M = 0 where the segment starts at a reset.
+    """
+
+    t: np.ndarray
+    setpoint: np.ndarray
+    estimate: np.ndarray
+    estimate_vel: np.ndarray
+    estimate_yaw: np.ndarray
+    commands: np.ndarray
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,6 +68,8 @@ class ReplayFlight:
         motors (N, 4) PWM M1..M4; vbat (N,) V; setpoint (N, 3) m; setpoint_yaw (N,) rad;
         estimate (N, 3) m, the onboard estimate; commands (N, 3) the logged roll and pitch
         (deg) and thrust (counts) commands.
+        history: the position loop's inputs and commands from its last reset to the segment's
+            start (`LoopHistory`); None where the flight is excluded.
         excluded: None, or the reason the flight is not re-flown (a check on the log itself;
             its rows are then as logged, unchecked).
     """
@@ -59,6 +86,7 @@ class ReplayFlight:
     setpoint_yaw: np.ndarray
     estimate: np.ndarray
     commands: np.ndarray
+    history: LoopHistory | None
     excluded: str | None
 
     @property
@@ -116,7 +144,7 @@ def load_replay_flight(path: str, fmt: str = "nanobench", start: float | None = 
                          f"a {fmt!r} log has no setpoint channels")
     header, body = _read_csv(path)
     needed = (("t", "px", "py", "pz") + NANOBENCH["motors"] + SETPOINT + (SETPOINT_YAW,)
-              + VELOCITY + ESTIMATE + COMMANDS)
+              + VELOCITY + ESTIMATE + ESTIMATE_VELOCITY + (ESTIMATE_YAW,) + COMMANDS)
     missing = [c for c in needed if c not in header]
     if missing:
         raise DcjaxError(f"flight log {path!r} lacks column(s) {missing}: replay needs the "
@@ -148,19 +176,32 @@ def load_replay_flight(path: str, fmt: str = "nanobench", start: float | None = 
     rows = slice(a, b)
     gap = np.linalg.norm(estimate[rows] - pos[rows], axis=1)
     excluded = None
+    unlogged = np.mean((commands[rows, 2] == 0) & on[rows])
     if not np.all(np.isfinite(gap)) or np.max(gap) > ESTIMATE_LIMIT_M:
         worst = int(np.nanargmax(gap)) if np.any(np.isfinite(gap)) else 0
         excluded = (f"the onboard estimate and Vicon disagree by {np.nanmax(gap):.2f} m at "
                     f"t = {t[a + worst]:.2f} s (over {ESTIMATE_LIMIT_M:g} m): the firmware flew "
                     f"on an estimate the replay cannot know")
+    elif unlogged > UNLOGGED_SHARE:
+        excluded = (f"the logged thrust command ({COMMANDS[2]}) is 0 on {unlogged:.0%} of the "
+                    f"segment's rows while all four motors run: the PID cascade, which resets "
+                    f"at a thrust command of 0, did not fly these rows or did not log them")
+    if excluded is not None:
         quat, gyro, vbat = (col(NANOBENCH["quat"])[rows], col(NANOBENCH["gyro"])[rows],
                             col(NANOBENCH["vbat"])[rows, 0])
+        history = None
     else:
         log = load_log(path, fmt, start=float(t[a]), stop=float(t[b - 1]))
         quat, gyro, vbat = log.quat, log.gyro_b, log.vbat
         if log.t.shape[0] != b - a:
             raise DcjaxError(f"flight log {path!r}: the segment's rows could not be checked")
+        resets = np.flatnonzero(commands[:a, 2] == 0)
+        past = slice(int(resets[-1]) + 1 if len(resets) else 0, a)
+        history = LoopHistory(t=t[past], setpoint=setpoint[past], estimate=estimate[past],
+                              estimate_vel=col(ESTIMATE_VELOCITY)[past],
+                              estimate_yaw=_column(path, header, body, ESTIMATE_YAW)[past],
+                              commands=commands[past])
     return ReplayFlight(path=path, t=t[rows], pos=pos[rows], vel=velocity[rows], quat=quat,
                         gyro=gyro, motors=motors[rows], vbat=vbat, setpoint=setpoint[rows],
                         setpoint_yaw=yaw[rows], estimate=estimate[rows],
-                        commands=commands[rows], excluded=excluded)
+                        commands=commands[rows], history=history, excluded=excluded)

@@ -176,7 +176,15 @@ def write_replay_log(path: str, vehicle: Vehicle, ctrl, track, trace, config: Si
     from dcjax.model.crazyflie_pid import euler_degrees
     from dcjax.sim.firmware_trace import held, position_commands, simulated_pwm
     from dcjax.sysid.flightlog import NANOBENCH
-    from dcjax.sysid.replaylog import COMMANDS, ESTIMATE, SETPOINT, SETPOINT_YAW, VELOCITY
+    from dcjax.sysid.replaylog import (
+        COMMANDS,
+        ESTIMATE,
+        ESTIMATE_VELOCITY,
+        ESTIMATE_YAW,
+        SETPOINT,
+        SETPOINT_YAW,
+        VELOCITY,
+    )
 
     tr = jax.tree.map(np.asarray, trace)
     times = np.asarray(track.times)
@@ -214,6 +222,7 @@ def write_replay_log(path: str, vehicle: Vehicle, ctrl, track, trace, config: Si
                **dict(zip(VELOCITY, v)), **dict(zip(NANOBENCH["gyro"], w)),
                **dict(zip(NANOBENCH["acc"], (0.0, 0.0, 1.0))),
                **dict(zip(NANOBENCH["motors"], m)), **dict(zip(ESTIMATE, p)),
+               **dict(zip(ESTIMATE_VELOCITY, v)), ESTIMATE_YAW: float(rpy[2]),
                **dict(zip(SETPOINT, sp)), SETPOINT_YAW: np.degrees(yaw),
                **dict(zip(COMMANDS, c)), "pwr_pm_vbat": vbat}
         rows.append(row)

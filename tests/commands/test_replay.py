@@ -37,7 +37,8 @@ def flown(tmp_path_factory):
                               yaw=jnp.zeros(600, F64), start_pos=jnp.asarray(sp[0]),
                               start_vel=jnp.zeros(3, F64),
                               start_quat=jnp.array([1.0, 0.0, 0.0, 0.0], F64),
-                              start_omega=jnp.zeros(3, F64), stop=jnp.asarray(5.99, F64))
+                              start_omega=jnp.zeros(3, F64), stop=jnp.asarray(5.99, F64),
+                              start_position_integral=jnp.zeros(3, F64))
         config = capacities_for_all([v], SimConfig(duration=6.0, dtype="float64",
                                                    divergence_bound=5.0))
         _, trace = jax.jit(rollout_trace, static_argnames="config")(v, ctrl, track,
@@ -76,6 +77,68 @@ def test_a_replayed_synthetic_flight_reproduces_itself(flown, tmp_path):
     assert record["measured_rmse_m"] > 0.1               # the flight does lag its setpoint
     assert "provenance" in result and (out / "replay.md").read_text().count("|") > 20
     assert (out / "synthetic_circle.png").stat().st_size > 0
+
+
+@pytest.fixture(scope="module")
+def climbed(tmp_path_factory):
+    """A flight that builds up position-loop memory before its circle: 2.5 s climbing from
+    0.3 m to a 1 m setpoint, then a 5.5 s circle; its trace, log and plant."""
+    with jax.enable_x64(True):
+        v = crazyflie(F64, thrust_to_weight=2.0)
+        ctrl = crazyflie_pid(F64)
+        times = np.arange(800) * 0.01
+        w = 2.0 * np.pi / 5.0
+        phase = np.maximum(times - 2.5, 0.0) * w
+        sp = np.stack([0.5 * np.cos(phase), 0.5 * np.sin(phase), np.ones_like(times)], -1)
+        track = SetpointTrack(times=jnp.asarray(times), pos=jnp.asarray(sp),
+                              yaw=jnp.zeros(800, F64), start_pos=jnp.array([0.5, 0.0, 0.3]),
+                              start_vel=jnp.zeros(3, F64),
+                              start_quat=jnp.array([1.0, 0.0, 0.0, 0.0], F64),
+                              start_omega=jnp.zeros(3, F64), stop=jnp.asarray(7.99, F64),
+                              start_position_integral=jnp.zeros(3, F64))
+        config = capacities_for_all([v], SimConfig(duration=8.0, dtype="float64",
+                                                   divergence_bound=5.0))
+        _, trace = jax.jit(rollout_trace, static_argnames="config")(v, ctrl, track,
+                                                                    config=config)
+        folder = tmp_path_factory.mktemp("climbed")
+        log = folder / "climbed.csv"
+        write_replay_log(str(log), v, ctrl, track, trace, config, ground_s=0.5)
+        plant = folder / "plant.toml"
+        plant.write_text(vehicle_toml(v))
+    return folder, log, plant, trace, sp
+
+
+def test_a_replay_from_mid_flight_starts_with_the_position_loops_memory(climbed, monkeypatch):
+    """Re-flown from 3 s into the flight, the replay starts with the position integrals the
+    flight had built up (the sum of the logged position error since the loop's reset, here at
+    the first airborne row) and so follows it; started without them it does not."""
+    from dcjax.commands import replay as replay_module
+
+    folder, log, plant, trace, sp = climbed
+    spec = parse_replay({"vehicle": str(plant), "logs": {"flights": [
+        {"path": str(log), "start": 3.5, "stop": 8.49}]}})
+    (record,) = replay(spec, None, progress=False)["flights"]
+    # the loop's 300 ticks over the 3 s before the start, each error in the body-yaw frame
+    rows = np.arange(1, 300) * 10 - 1          # the trace row of the state at each tick after 0
+    pos = np.concatenate([[[0.5, 0.0, 0.3]], np.asarray(trace.pos)[rows]])
+    w, x, y, z = np.concatenate([[[1.0, 0.0, 0.0, 0.0]], np.asarray(trace.quat)[rows]]).T
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    err = sp[:300] - pos
+    body = np.stack([np.cos(yaw) * err[:, 0] + np.sin(yaw) * err[:, 1],
+                     -np.sin(yaw) * err[:, 0] + np.cos(yaw) * err[:, 1], err[:, 2]], -1)
+    expected = np.sum(body, axis=0) * 0.01
+    assert expected[2] > 0.1                   # the climb left memory behind
+    np.testing.assert_allclose(record["start_memory"]["position_integral"], expected,
+                               atol=1e-9)
+    assert record["start_memory"]["attitude_cmd_rmse_deg"] < 1e-6
+    assert record["replay_error_m"] < 0.01, record      # the other integrators start at hover
+
+    forgetful = [dict(m, position_integral=[0.0, 0.0, 0.0])
+                 for m in replay_module.start_memories(spec, [
+                     replay_module.load_replay_flight(str(log), "nanobench", 3.5, 8.49)])]
+    monkeypatch.setattr(replay_module, "start_memories", lambda *_: forgetful)
+    (without,) = replay(spec, None, progress=False)["flights"]
+    assert without["replay_error_m"] > 4 * record["replay_error_m"], without
 
 
 def test_the_best_lag_recovers_a_known_shift():
@@ -125,6 +188,26 @@ def test_bad_logs_get_one_error_line(flown, tmp_path, capsys, change, message):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("dcjax: error: "), err
     assert re.search(message, err[0]), err[0]
+
+
+def test_a_flight_whose_thrust_command_is_not_logged_is_excluded_saying_why(flown, tmp_path):
+    """The log contradicts itself (motors running on a thrust command of 0, at which the PID
+    cascade resets): the flight is listed, excluded, with the reason; nothing is re-flown."""
+    folder, log, plant, _ = flown
+    bad = tmp_path / "unlogged.csv"
+
+    def unlogged(rows):
+        for r in rows:
+            r["pid_controller_cmd_thrust"] = "0.0"
+        return rows
+
+    _rewrite(log, bad, unlogged)
+    spec = parse_replay({"vehicle": str(plant), "logs": {"flights": [str(bad), str(log)]}})
+    excluded, flown_record = replay(spec, None, progress=False)["flights"]
+    assert re.search(r"thrust command .* is 0 on 100% of the segment's rows while all four "
+                     r"motors run", excluded["excluded"]), excluded
+    assert excluded["replay_error_m"] is None and excluded["start_memory"] is None
+    assert flown_record["excluded"] is None and flown_record["replay_error_m"] < 1e-3
 
 
 def test_an_unknown_gain_names_the_closest(flown, tmp_path, capsys):
