@@ -30,6 +30,8 @@ from dcjax.sysid.fit import (
     UNITS,
     Fit,
     IdentifySpec,
+    drag_estimate,
+    drag_of,
     estimates,
     fit_logs,
     fmt_estimate,
@@ -215,12 +217,21 @@ def fit_record(spec: IdentifySpec, fit: Fit) -> dict:
                         "set": "train" if i < fit.n_train else "test",
                         "windows": int(fit.windows[i].start.shape[0]),
                         "command_shift_s": float(fit.windows[i].command_shift),
-                        "estimates": estimates(spec, fit.per_theta[i], fit.scales[i]),
+                        "estimates": (estimates(spec, fit.per_theta[i], fit.scales[i])
+                                      | drag_of(spec, fit.data, [i])),
                         "nrmse": fit.scores.per_log_nrmse[i], "rmse": fit.scores.per_log_rmse[i],
                         "hold_nrmse": hold_nrmse(one, fit.norms[i]),
                         "bias": bias_record(fit.scores.bias[i], inertia)})
     train_est = [p["estimates"] for p in per_log if p["set"] == "train"]
     w = spec.windows
+    mass = float(spec.vehicle.mass)
+    drag = None if "drag_coeff" not in spec.free else {
+        "kind": ("the accelerometer's body x, y against the body velocity: a_xy = −(c/m)·v_b,xy "
+                 "+ a constant per log and axis; r2: the share of the readings' variance the "
+                 "line explains"),
+        "r2_train": drag_estimate(fit.data, range(fit.n_train), mass)["drag_r2"],
+        "r2_per_log": {e.label: drag_estimate(fit.data, [i], mass)["drag_r2"]
+                       for i, e in enumerate(entries)}}
     return {
         "provenance": provenance(spec.raw, "identify"),
         "name": spec.name, "vehicle": spec.vehicle_label, "free": list(spec.free),
@@ -238,6 +249,7 @@ def fit_record(spec: IdentifySpec, fit: Fit) -> dict:
                        "test": hold_nrmse(*logs_and_norm(fit.data, range(fit.n_train, n_logs)))
                        if n_logs > fit.n_train else None},
         "loss": {"grid_best": float(np.min(fit.surface)), "final": fit.final_loss},
+        "drag_fit": drag,
         "model": {"window_s": w.window, "stride_s": w.stride, "dt_s": w.dt,
                   "command_hold_s": w.command_hold,
                   "loss": spec.loss,
@@ -329,6 +341,11 @@ def run_notes(spec: IdentifySpec, result: dict) -> list[str]:
                          "across logs (their sum varies less than half as much as either): "
                          "these logs fix the total lag better than its split. Read "
                          "mixer_delay and motor_time_constant together, with the uncertainty.")
+    if result.get("drag_fit"):
+        notes.append(f"drag_coeff is fitted in closed form, apart from the windows' loss: the "
+                     f"accelerometer's body x, y against the body velocity (the thrust has no "
+                     f"body x, y part), r² {result['drag_fit']['r2_train']:.2f} on the training "
+                     f"logs (drag_fit).")
     if result.get("plant_refused"):
         notes.append(f"No plant.toml: the estimates make no valid vehicle "
                      f"({result['plant_refused']}).")
@@ -364,7 +381,8 @@ def evaluate(spec: IdentifySpec, plant_path: str, out_dir: str | None,
               "thrust_scale": scale, "mixer_delay": float(plant.mixer_delay),
               "motor_gain": float(plant.motor_gain),
               "flapping_moment": float(plant.flapping_moment), "arm": float(plant.arm),
-              "kappa": float(plant.kappa), **sets, "per_log": per_log}
+              "kappa": float(plant.kappa), "drag_coeff": float(plant.drag_coeff), **sets,
+              "per_log": per_log}
     if progress:
         print(f"evaluate {plant_path} on {spec.name}: train NRMSE {fmt_estimate(sets['train_nrmse'])}; "
               f"test NRMSE {fmt_estimate(sets['test_nrmse'])}")

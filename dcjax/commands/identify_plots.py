@@ -68,9 +68,10 @@ def plot_per_log(result: dict, out_file: str):
     labels = [p["log"] for p in result["per_log"]]
     y = np.arange(len(labels))
     scale = {"mixer_delay": 1e3, "motor_time_constant": 1e3, "thrust_scale": 1.0,
-             "flapping_moment": 1e4, "arm": 1e3, "kappa": 1e3}
+             "flapping_moment": 1e4, "arm": 1e3, "kappa": 1e3, "drag_coeff": 1e3}
     unit = {"mixer_delay": "ms", "motor_time_constant": "ms", "thrust_scale": "",
-            "flapping_moment": "1e-4 N m per m/s", "arm": "mm", "kappa": "mm"}
+            "flapping_moment": "1e-4 N m per m/s", "arm": "mm", "kappa": "mm",
+            "drag_coeff": "1e-3 N s/m"}
     for ax, key in zip(axes[0], keys):
         vals = np.array([p["estimates"][key] for p in result["per_log"]]) * scale[key]
         colours = ["C0" if p["set"] == "train" else "C2" for p in result["per_log"]]

@@ -30,10 +30,11 @@ from dcjax.sysid import shooting
 from dcjax.sysid.flightlog import CHANNEL_WORDS, load_log
 
 FREE = ("mixer_delay", "motor_gain", "thrust_scale", "inertia", "flapping_moment", "arm",
-        "kappa")
-# θ layout: the unconstrained coordinates each free parameter is optimised in.
+        "kappa", "drag_coeff")
+# θ layout: the unconstrained coordinates each free parameter is optimised in (drag_coeff has
+# none: it is fitted in closed form, `drag_estimate`).
 WIDTH = {"mixer_delay": 1, "motor_gain": 1, "thrust_scale": 1, "inertia": 3,
-         "flapping_moment": 1, "arm": 1, "kappa": 1}
+         "flapping_moment": 1, "arm": 1, "kappa": 1, "drag_coeff": 0}
 DELAY_UNIT = 0.01          # s: mixer_delay = θ · 10 ms
 TAU_UNIT = 0.05            # s: 1/λ_η = 50 ms · e^θ
 MOMENT_UNIT = 1e-4         # N·m/(m/s): flapping_moment = θ · 1e-4 (a Crazyflie's is ~3e-4)
@@ -100,10 +101,11 @@ def read_logs_noting_gaps(spec: IdentifySpec, entries) -> tuple[list, list]:
                        stop=e.stop)
         missing = log.missing()
         no_pose = [k for k in ("quat", "pos") if k in missing]
-        if "flapping_moment" in spec.free and no_pose:
-            raise DcjaxError(f"flapping_moment cannot be fitted from {e.path!r}: the moment "
-                             f"needs the body velocity, and the log has no {_lacks(no_pose)}; "
-                             f"drop flapping_moment from free")
+        for name, what in (("flapping_moment", "the moment"), ("drag_coeff", "the drag")):
+            if name in spec.free and no_pose:
+                raise DcjaxError(f"{name} cannot be fitted from {e.path!r}: {what} needs the "
+                                 f"body velocity, and the log has no {_lacks(no_pose)}; drop "
+                                 f"{name} from free")
         out.append(shooting.cut_windows(log, spec.windows, spec.motor_order, spec.cmap.vbat_ref))
         if missing:
             notes.append(f"{e.label} has no {_lacks(missing)}"
@@ -176,7 +178,8 @@ def theta_at(spec: IdentifySpec, mixer_delay, time_constant) -> np.ndarray:
         parts.append({"mixer_delay": [mixer_delay / DELAY_UNIT],
                       "motor_gain": [math.log(time_constant / TAU_UNIT)],
                       "thrust_scale": [0.0], "inertia": [0.0, 0.0, 0.0],
-                      "flapping_moment": [0.0], "arm": [0.0], "kappa": [0.0]}[f])
+                      "flapping_moment": [0.0], "arm": [0.0], "kappa": [0.0],
+                      "drag_coeff": []}[f])
     return np.concatenate(parts).astype(np.float64)
 
 
@@ -204,7 +207,34 @@ def estimates(spec: IdentifySpec, theta, scale0) -> dict:
 UNITS = {"mixer_delay": "s", "motor_gain": "1/s", "motor_time_constant": "s",
          "thrust_scale": "1 (times the command map)", "inertia": "kg m²",
          "flapping_moment": "N m per m/s (the moment c·(v_b × e_z))", "arm": "m",
-         "kappa": "m (rotor torque / thrust)"}
+         "kappa": "m (rotor torque / thrust)", "drag_coeff": "N s/m (the force −c·v)"}
+
+
+def drag_of(spec: IdentifySpec, data: shooting.LogWindows, idx) -> dict:
+    """{"drag_coeff": c} of logs `idx` where drag_coeff is free, else {}."""
+    if "drag_coeff" not in spec.free:
+        return {}
+    return {"drag_coeff": drag_estimate(data, idx, float(spec.vehicle.mass))["drag_coeff"]}
+
+
+def drag_estimate(data: shooting.LogWindows, idx, mass: float) -> dict:
+    """The linear drag c of f_A = −c·v (5.3) from stacked logs `idx`, in closed form.
+
+    The thrust acts along the body z axis, so the accelerometer's body x and y read the other
+    forces alone: a_xy = −(c/m)·v_b,xy + b, with b a constant per log and axis (the sensor's
+    bias and the vehicle's trim). Least squares over every window start, one c for all the logs.
+    Returns {"drag_coeff": c, "drag_r2": the share of the readings' variance (about each log's
+    mean) the line explains}."""
+    acc = np.asarray(data.acc_xy0)[list(idx)]
+    vel = np.asarray(data.vel_b0)[list(idx), :, :2]
+    real = np.asarray(data.mask)[list(idx)].max(axis=-1)[..., None]   # (logs, W, 1)
+    count = np.maximum(real.sum(axis=1, keepdims=True), 1.0)
+    centred = lambda x: (x - np.sum(real * x, axis=1, keepdims=True) / count) * real  # noqa: E731
+    a, v = centred(acc), centred(vel)
+    slope = float(np.sum(a * v) / np.sum(v * v))
+    residual = a - slope * v
+    return {"drag_coeff": -slope * mass,
+            "drag_r2": float(1.0 - np.sum(residual * residual) / np.sum(a * a))}
 
 
 # ---- the loss and the fit -----------------------------------------------------------------------
@@ -341,7 +371,8 @@ def plant_vehicle(spec: IdentifySpec, est: dict, scale: float) -> Vehicle:
                   thrust_to_weight=tw,
                   motor_gain=est.get("motor_gain", float(v.motor_gain)),
                   mixer_delay=est.get("mixer_delay", float(v.mixer_delay)),
-                  position_delay=float(v.position_delay), drag_coeff=float(v.drag_coeff),
+                  position_delay=float(v.position_delay),
+                  drag_coeff=est.get("drag_coeff", float(v.drag_coeff)),
                   flapping_moment=est.get("flapping_moment", float(v.flapping_moment)),
                   name=spec.name, position_hz=v.position_hz, attitude_hz=v.attitude_hz,
                   mixer_hz=v.mixer_hz)
@@ -404,7 +435,8 @@ def identify_each(spec: IdentifySpec, logs: list) -> list:
     data = jax.tree.map(jnp.asarray, shooting.stack_windows(windows))
     loss_fn, _, fit_fn, _ = make_programs(spec, max(shooting.window_steps(w) for w in windows))
     per_theta, _, scales = fit_each(data, grid_thetas(spec)[2], loss_fn, fit_fn, spec)
-    return [estimates(spec, th, sc) for th, sc in zip(per_theta, scales)]
+    return [estimates(spec, th, sc) | drag_of(spec, data, [i])
+            for i, (th, sc) in enumerate(zip(per_theta, scales))]
 
 
 def spread(per_log_estimates: list) -> dict:
@@ -493,7 +525,7 @@ def fit_logs(spec: IdentifySpec, train_w: list, test_w: list, say=_silent, lap=_
     theta = np.asarray(theta)
     if not np.all(np.isfinite(theta)):
         raise DcjaxError("the fit diverged (non-finite parameters): lower fit.learning_rate")
-    joint = estimates(spec, theta, scale0)
+    joint = estimates(spec, theta, scale0) | drag_of(spec, data_all, range(n_train))
     lap("joint_fit")
     say("  joint fit: " + ", ".join(f"{k} {fmt_estimate(v)}" for k, v in joint.items()))
 

@@ -175,6 +175,8 @@ class LogWindows:
         time: (W, S) s of each sample after its window's start.
         omega0: (W, 3) measured body rates at each start; quat0: (W, 4) measured attitude.
         vel_b0: (W, 3) the velocity at each start in the body frame, m/s.
+        acc_xy0: (W, 2) the accelerometer's body x, y at each start, m/s² (the drag's force per
+            mass, `fit.drag_estimate`).
         omega_hist: (W, P, 3) the true body rates at the P ticks up to each start (oldest first;
             the last is a window's initial state): the measured rates one gyro-filter group
             delay later (P = 1 and omega_hist = omega0 without a gyro filter).
@@ -191,6 +193,7 @@ class LogWindows:
     omega0: np.ndarray
     quat0: np.ndarray
     vel_b0: np.ndarray
+    acc_xy0: np.ndarray
     omega_hist: np.ndarray
     gyro: np.ndarray
     acc_z: np.ndarray
@@ -318,6 +321,7 @@ def cut_windows(log: FlightLog, spec: WindowSpec, motor_order,
         mask[w, 1:n] = 1.0
     return LogWindows(command=command, vbat=vbat, start=start, offset=offset, time=time,
                       omega0=log.gyro_b[starts], quat0=quat0, vel_b0=vel_b0,
+                      acc_xy0=log.acc_b[starts, :2],
                       omega_hist=omega_hist,
                       gyro=gyro, acc_z=acc_z, mask=mask, command_shift=np.asarray(shift))
 
@@ -347,7 +351,7 @@ def stack_windows(items: list[LogWindows]) -> LogWindows:
             command=pad(w.command, (k, 4), edge=True), vbat=pad(w.vbat, (k,), edge=True),
             start=pad(w.start, (n_w,)), offset=pad(w.offset, (n_w, n_s)),
             time=pad(w.time, (n_w, n_s)), omega0=pad(w.omega0, (n_w, 3)), quat0=quat0,
-            vel_b0=pad(w.vel_b0, (n_w, 3)),
+            vel_b0=pad(w.vel_b0, (n_w, 3)), acc_xy0=pad(w.acc_xy0, (n_w, 2)),
             omega_hist=pad(w.omega_hist, (n_w,) + w.omega_hist.shape[1:]),
             gyro=pad(w.gyro, (n_w, n_s, 3)), acc_z=pad(w.acc_z, (n_w, n_s)),
             mask=pad(w.mask, (n_w, n_s)), command_shift=w.command_shift))

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dcjax.model.controllers import controller, known_compensation
+from dcjax.model.rotation import quat_to_rotation
 from dcjax.model.trajectory import Trajectory, figure_eight
 from dcjax.model.vehicle import GRAVITY, Vehicle
 from dcjax.sim import runner
@@ -117,10 +118,12 @@ def synthetic_log(vehicle: Vehicle, *, thrust_scale: float, seed: int = 0,
     for rotor, column in enumerate(motor_order):     # log column of each dcjax rotor
         pwm[:, column - 1] = pwm_rotors[:, rotor]
     pwm = np.clip(np.round(pwm), 1.0, 65535.0)
-    acc = np.zeros((n, 3))
-    specific_force = firmware_lowpass(tr.eta.sum(axis=1) / float(vehicle.mass), acc_lowpass_hz,
-                                      config.dt)
-    acc[:, 2] = specific_force[idx]
+    # the accelerometer reads the thrust (body z) and the drag −c·v, rotated into the body
+    rot = np.asarray(jax.vmap(quat_to_rotation)(jnp.asarray(tr.quat)))    # body → world
+    drag_b = np.einsum("nji,nj->ni", rot, -float(vehicle.drag_coeff) * tr.vel)
+    specific = drag_b / float(vehicle.mass)
+    specific[:, 2] += tr.eta.sum(axis=1) / float(vehicle.mass)
+    acc = firmware_lowpass(specific, acc_lowpass_hz, config.dt)[idx]
     acc += acc_noise * rng.standard_normal((n, 3))
     rates = firmware_lowpass(tr.omega_b, gyro_lowpass_hz, config.dt)
     gyro = rates[idx] + gyro_noise * rng.standard_normal((n, 3))

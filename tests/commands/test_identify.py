@@ -25,7 +25,7 @@ EXCERPTS = [os.path.join(DATA, "nanobench_B2_circle_fast_rep1_excerpt.csv"),
 # programs in the run's compilation cache (the suite's time is mostly compilation).
 EXCERPT_CONFIG = f"""
 name = "excerpt"
-free = ["mixer_delay", "motor_gain", "thrust_scale", "flapping_moment"]
+free = ["mixer_delay", "motor_gain", "thrust_scale", "flapping_moment", "drag_coeff"]
 [logs]
 train = ["{EXCERPTS[0]}"]
 test = ["{EXCERPTS[1]}"]
@@ -98,7 +98,7 @@ def test_cli_identify_then_evaluate_on_the_shipped_excerpts(tmp_path):
     assert done.returncode == 0, done.stderr
     result = json.loads((out / "identify.json").read_text())
     assert set(result["estimates"]) == {"mixer_delay", "motor_gain", "motor_time_constant",
-                                        "thrust_scale", "flapping_moment"}
+                                        "thrust_scale", "flapping_moment", "drag_coeff"}
     assert [p["set"] for p in result["per_log"]] == ["train", "test"]
     assert set(result["test_nrmse"]) == set(shooting.CHANNELS)
     # each log's profiled bias, and its torque J·β (the inertia is not free here: the base's)
@@ -120,6 +120,11 @@ def test_cli_identify_then_evaluate_on_the_shipped_excerpts(tmp_path):
     plant = load_vehicle(str(out / "plant.toml"), dtype=jnp.float64)
     assert float(plant.mixer_delay) == pytest.approx(result["estimates"]["mixer_delay"])
     assert float(plant.flapping_moment) == pytest.approx(result["estimates"]["flapping_moment"])
+    # the drag, in closed form from the accelerometer's body x, y: a Crazyflie's ~0.01 N s/m
+    assert float(plant.drag_coeff) == pytest.approx(result["estimates"]["drag_coeff"])
+    assert 0.005 < result["estimates"]["drag_coeff"] < 0.03, result["estimates"]
+    r2 = result["drag_fit"]["r2_per_log"]      # the figure-eight's 4 s sweep its velocity
+    assert r2["nanobench_B3_figure8_fast_rep1_excerpt"] > 0.8, r2
     # the notes speak of this run only: its settings (no IMU filter in this config), nothing
     # measured on other data
     notes = " ".join(result["notes"])

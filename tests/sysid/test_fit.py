@@ -19,6 +19,7 @@ from dcjax.sim.clock import SimConfig, capacities_for_all
 from dcjax.sim.closed_loop import rollout_trace
 from dcjax.sysid import shooting
 from dcjax.sysid.fit import (
+    drag_estimate,
     grid_program,
     hover_scale,
     identify_each,
@@ -192,6 +193,24 @@ def test_identify_recovers_the_split_from_1khz_micro_sd_logs():
     for (delay, tau), est in zip(truths, identify_each(spec, logs)):
         assert abs(est["mixer_delay"] - delay) < 3e-4, (delay, tau, est)
         assert abs(est["motor_time_constant"] / tau - 1.0) < 0.05, (delay, tau, est)
+
+
+@pytest.mark.parametrize("drag", [0.0, 0.013])
+def test_the_drag_is_recovered_from_the_accelerometers_body_x_and_y(drag):
+    """Synthetic 100 Hz logs whose accelerometer reads the drag −c·v in the body frame (through
+    the firmware's 30 Hz filter, with noise and a draining battery): c within 3 % (none: under
+    3e-4 N s/m), and the line explains the readings (r² over 0.9 with drag)."""
+    v = crazyflie(jnp.float64, drag_coeff=drag)
+    log = synthetic_log(v, thrust_scale=0.7, seed=3, duration=12.0, acc_lowpass_hz=30.0,
+                        path="drag")
+    spec = _spec(["drag"], free=["mixer_delay", "drag_coeff"])
+    data = shooting.stack_windows([shooting.cut_windows(log, spec.windows, spec.motor_order)])
+    fit = drag_estimate(data, [0], float(v.mass))
+    if drag:
+        assert fit["drag_coeff"] == pytest.approx(drag, rel=0.03), fit
+        assert fit["drag_r2"] > 0.9, fit
+    else:
+        assert abs(fit["drag_coeff"]) < 3e-4, fit
 
 
 def test_the_command_shift_is_half_the_shorter_of_the_hold_and_the_sample_interval():
