@@ -23,8 +23,8 @@ import dataclasses
 import json
 import os
 
-PER_WINDOW = ("start", "offset", "time", "omega0", "quat0", "vel_b0", "omega_hist", "gyro",
-              "acc_z", "mask")
+PER_WINDOW = ("start", "offset", "time", "omega0", "quat0", "vel_b0", "acc_xy0", "omega_hist",
+              "gyro", "acc_z", "mask")
 
 
 def subset(windows, keep):

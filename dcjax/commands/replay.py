@@ -44,7 +44,10 @@ from dcjax.sim.firmware_trace import (
 from dcjax.sim.validation import validate_crazyflie_pid
 from dcjax.sysid.replaylog import ReplayFlight, load_replay_flight
 
-TOP_KEYS = {"name", "vehicle", "controller", "gains", "format", "logs", "whatif"}
+TOP_KEYS = {"name", "vehicle", "controller", "gains", "format", "estimate", "logs", "whatif"}
+# What the firmware's position loop flies on: the simulated state plus the logged onboard
+# estimate's error ("logged", as the vehicle flew on its estimate), or the state itself ("none").
+ESTIMATES = ("logged", "none")
 # What-if axes: each re-flies every flight with one plant change at each of its values.
 WHATIF_AXES = {"position_delay": "s added to Δ_f", "mixer_delay": "s added to Δ_η",
                "delay_scale": "× Δ_f, Δ_η and 1/λ_η", "motor_time_constant": "s added to 1/λ_η"}
@@ -62,6 +65,7 @@ class ReplaySpec:
     gains: fw.CrazyfliePid
     gains_source: str
     fmt: str
+    estimate: str
     flights: tuple
     whatif: dict
     raw: dict
@@ -106,6 +110,11 @@ def parse_replay(raw: dict, name: str = "replay", config_dir: str = ".") -> Repl
     gains, source = parse_gains(raw.get("gains"), config_dir)
     validate_crazyflie_pid(gains, vehicle.position_hz)
     fmt = raw.get("format", "nanobench")
+    estimate = raw.get("estimate", "logged")
+    if estimate not in ESTIMATES:
+        raise DcjaxError(f"estimate must be one of {list(ESTIMATES)} (what the position loop flies "
+                         f"on: the state plus the logged estimate's error, or the state), got "
+                         f"{show(estimate)}")
     logs = raw.get("logs")
     if not isinstance(logs, dict) or "flights" not in logs:
         raise DcjaxError("replay config needs a [logs] table with flights = [...]")
@@ -114,7 +123,8 @@ def parse_replay(raw: dict, name: str = "replay", config_dir: str = ".") -> Repl
     if not flights:
         raise DcjaxError("logs.flights is empty: give at least one flight log")
     return ReplaySpec(name=raw.get("name", name), vehicle_label=label, vehicle=vehicle,
-                      gains=gains, gains_source=source, fmt=fmt, flights=flights,
+                      gains=gains, gains_source=source, fmt=fmt, estimate=estimate,
+                      flights=flights,
                       whatif=parse_whatif(raw.get("whatif", {})), raw=raw)
 
 
@@ -143,10 +153,11 @@ def load_replay(path: str) -> ReplaySpec:
 
 # ---- the batch ----------------------------------------------------------------------------------
 
-def setpoint_track(flight: ReplayFlight, n: int, position_integral) -> SetpointTrack:
+def setpoint_track(flight: ReplayFlight, n: int, position_integral,
+                   estimate: str = "logged") -> SetpointTrack:
     """The flight's setpoint from its segment's start (t = 0), padded to n samples by holding
-    the last, and its logged start state (Vicon pose and velocity, gyro rates; the position
-    PIDs' integrals as `start_memories` finds them)."""
+    the last, its logged start state (Vicon pose and velocity, gyro rates; the position PIDs'
+    integrals as `start_memories` finds them) and the estimate's error the loop flies on."""
     times = flight.t - flight.t[0]
     pad = n - times.shape[0]
     last = times[-1]
@@ -156,7 +167,17 @@ def setpoint_track(flight: ReplayFlight, n: int, position_integral) -> SetpointT
                          start_pos=flight.pos[0], start_vel=flight.vel[0],
                          start_quat=flight.quat[0], start_omega=flight.gyro[0],
                          stop=np.asarray(last),
-                         start_position_integral=np.asarray(position_integral))
+                         start_position_integral=np.asarray(position_integral),
+                         estimate_error=edge(estimate_error(flight, estimate)))
+
+
+def estimate_error(flight: ReplayFlight, estimate: str) -> np.ndarray:
+    """What the position loop's inputs get added, (N, 6): the logged onboard estimate's error
+    (estimate − Vicon) in position and velocity with `estimate = "logged"`, zeros with
+    "none"."""
+    if estimate == "none":
+        return np.zeros((flight.t.shape[0], 6))
+    return np.concatenate([flight.estimate - flight.pos, flight.estimate_vel - flight.vel], -1)
 
 
 # A replay more than this far from its setpoint has left the flight (a logged setpoint can
@@ -214,7 +235,8 @@ def fly(spec: ReplaySpec, flights: list[ReplayFlight]):
     ctrls = [dataclasses.replace(spec.gains, vbat=jnp.asarray(float(np.mean(f.vbat))))
              for f in flights]
     memories = start_memories(spec, flights)
-    tracks = [setpoint_track(f, n, m["position_integral"]) for f, m in zip(flights, memories)]
+    tracks = [setpoint_track(f, n, m["position_integral"], spec.estimate)
+              for f, m in zip(flights, memories)]
     vehicles = [spec.vehicle] * len(flights)
     config = sim_config(vehicles, max(f.t[-1] - f.t[0] for f in flights))
     metrics, trace = runner.run_batch(stack(vehicles), stack(ctrls), stack(tracks), config,
@@ -306,6 +328,8 @@ def flight_record(spec: ReplaySpec, flight: ReplayFlight, ctrl, track, trace,
         "thrust_cmd_mean": {"predicted": float(np.mean(cmd[:, 2])),
                             "logged": float(np.mean(logged[:, 2]))},
         "vbat_mean_V": float(ctrl.vbat),
+        "estimate_error_rms": {"position_m": rms(flight.estimate - flight.pos),
+                               "velocity_mps": rms(flight.estimate_vel - flight.vel)},
         "excluded": None,
         "_plot": {"t": t, "setpoint": flight.setpoint, "measured": flight.pos,
                   "predicted": sim_pos},
@@ -414,7 +438,8 @@ def replay(spec: ReplaySpec, out_dir: str | None, progress: bool = True,
     if flown:
         check_size(f"the replay {spec.name!r}", replay_size(spec, flown), max_memory_gb)
     say(f"replay {spec.name}: {len(flown)} of {len(flights)} flights on {spec.vehicle_label} "
-        f"with crazyflie_pid ({spec.gains_source})")
+        f"with crazyflie_pid ({spec.gains_source}), flying on "
+        + ("the logged estimate" if spec.estimate == "logged" else "the simulated state"))
     records = {}
     if flown:
         config, ctrls, tracks, memories, metrics, trace = fly(spec, flown)
@@ -442,7 +467,7 @@ def replay(spec: ReplaySpec, out_dir: str | None, progress: bool = True,
                 f"{r['predicted_lag_s']:.2f} s")
     result = {"provenance": provenance(spec.raw, "replay"), "name": spec.name,
               "vehicle": spec.vehicle_label, "controller": "crazyflie_pid",
-              "gains": spec.gains_source, "seconds": seconds,
+              "gains": spec.gains_source, "estimate": spec.estimate, "seconds": seconds,
               "flights": [{k: v for k, v in r.items() if k != "_plot"} for r in ordered]}
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)

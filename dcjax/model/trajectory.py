@@ -177,6 +177,10 @@ class SetpointTrack:
         start_position_integral: the firmware position PIDs' integrals at t = 0 (m·s, body-yaw
             frame, (3,)), as the logged flight held them: `crazyflie_pid` starts from them (its
             velocity integrators at the plant's hover); the chapter's controllers ignore them.
+        estimate_error: what `crazyflie_pid`'s position loop sees added to the position and
+            velocity at each sample (m, m/s, world, (N, 6)), held: the logged onboard
+            estimate's error, so that the loop flies on the estimate the vehicle flew on (zeros:
+            on the state itself); the chapter's controllers ignore it.
     """
 
     times: jax.Array
@@ -188,6 +192,7 @@ class SetpointTrack:
     start_omega: jax.Array
     stop: jax.Array
     start_position_integral: jax.Array
+    estimate_error: jax.Array
 
 
 jax.tree_util.register_dataclass(

@@ -46,7 +46,13 @@ from dcjax.model.motors import switch_decays, switched_motor_response
 from dcjax.model.position import PositionState, position_control
 from dcjax.model.rate import RateState, rate_control
 from dcjax.model.rotation import matvec, rotation_to_quat
-from dcjax.model.trajectory import SetpointTrack, Trajectory, evaluate, position
+from dcjax.model.trajectory import (
+    SetpointTrack,
+    Trajectory,
+    evaluate,
+    held_index,
+    position,
+)
 from dcjax.model.vehicle import (
     GRAVITY,
     Vehicle,
@@ -285,6 +291,15 @@ class ChapterLaw:
         return u, rate_state, mixer_state
 
 
+def observed_position_velocity(traj, t, body: RigidBodyState):
+    """The position and velocity the firmware's position loop sees at t: a `SetpointTrack`'s
+    logged estimate error added to the state (the vehicle flew on its estimate)."""
+    if not isinstance(traj, SetpointTrack):
+        return body.pos, body.vel
+    error = traj.estimate_error[held_index(traj, t)]
+    return body.pos + error[:3], body.vel + error[3:]
+
+
 class FirmwareLaw:
     """The Crazyflie firmware's PID cascade (`dcjax.model.crazyflie_pid`).
 
@@ -294,9 +309,9 @@ class FirmwareLaw:
     @staticmethod
     def position(vehicle, ctrl, traj, t, body, state, dt_pos):
         ref = evaluate(traj, t)
-        yaw = euler_degrees(body.quat)[2]
-        out, state = position_velocity(ctrl, ref.pos, body.pos, body.vel, yaw, state,
-                                       1.0 / dt_pos)
+        pos, vel = observed_position_velocity(traj, t, body)
+        out, state = position_velocity(ctrl, ref.pos, pos, vel, euler_degrees(body.quat)[2],
+                                       state, 1.0 / dt_pos)
         return jnp.concatenate([out, (ref.yaw * DEG)[None]]), state
 
     @staticmethod

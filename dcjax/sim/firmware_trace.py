@@ -52,6 +52,8 @@ def position_commands(vehicle: Vehicle, ctrl, track: SetpointTrack, trace, confi
                     np.asarray(track.start_quat))
     t = np.arange(ticks) * loops.dt_position
     setpoint = held(np.asarray(track.times), np.asarray(track.pos), t)
+    error = held(np.asarray(track.times), np.asarray(track.estimate_error), t)
+    pos, vel = pos + error[:, :3], vel + error[:, 3:]      # what the loop saw (closed_loop)
 
     def step(state, inputs):
         sp, p, v, q = inputs

@@ -66,8 +66,8 @@ class ReplayFlight:
     Attributes:
         t (N,); pos, vel (N, 3) Vicon, world; quat (N, 4) (w, x, y, z); gyro (N, 3) rad/s body;
         motors (N, 4) PWM M1..M4; vbat (N,) V; setpoint (N, 3) m; setpoint_yaw (N,) rad;
-        estimate (N, 3) m, the onboard estimate; commands (N, 3) the logged roll and pitch
-        (deg) and thrust (counts) commands.
+        estimate, estimate_vel (N, 3) m and m/s, the onboard estimate, world; commands (N, 3)
+        the logged roll and pitch (deg) and thrust (counts) commands.
         history: the position loop's inputs and commands from its last reset to the segment's
             start (`LoopHistory`); None where the flight is excluded.
         excluded: None, or the reason the flight is not re-flown (a check on the log itself;
@@ -85,6 +85,7 @@ class ReplayFlight:
     setpoint: np.ndarray
     setpoint_yaw: np.ndarray
     estimate: np.ndarray
+    estimate_vel: np.ndarray
     commands: np.ndarray
     history: LoopHistory | None
     excluded: str | None
@@ -154,8 +155,8 @@ def load_replay_flight(path: str, fmt: str = "nanobench", start: float | None = 
     t = _column(path, header, body, "t")
     t = t - t[0]
     pos, motors = col(("px", "py", "pz")), col(NANOBENCH["motors"])
-    setpoint, velocity, estimate, commands = (col(SETPOINT), col(VELOCITY), col(ESTIMATE),
-                                              col(COMMANDS))
+    setpoint, velocity, commands = col(SETPOINT), col(VELOCITY), col(COMMANDS)
+    estimate, estimate_vel = col(ESTIMATE), col(ESTIMATE_VELOCITY)
     yaw = np.radians(_column(path, header, body, SETPOINT_YAW))
     on = np.all(motors > 0, axis=1)
     if not np.any(on & (pos[:, 2] > pos[0, 2] + AIRBORNE_M)):
@@ -198,10 +199,11 @@ def load_replay_flight(path: str, fmt: str = "nanobench", start: float | None = 
         resets = np.flatnonzero(commands[:a, 2] == 0)
         past = slice(int(resets[-1]) + 1 if len(resets) else 0, a)
         history = LoopHistory(t=t[past], setpoint=setpoint[past], estimate=estimate[past],
-                              estimate_vel=col(ESTIMATE_VELOCITY)[past],
+                              estimate_vel=estimate_vel[past],
                               estimate_yaw=_column(path, header, body, ESTIMATE_YAW)[past],
                               commands=commands[past])
     return ReplayFlight(path=path, t=t[rows], pos=pos[rows], vel=velocity[rows], quat=quat,
                         gyro=gyro, motors=motors[rows], vbat=vbat, setpoint=setpoint[rows],
                         setpoint_yaw=yaw[rows], estimate=estimate[rows],
+                        estimate_vel=estimate_vel[rows],
                         commands=commands[rows], history=history, excluded=excluded)

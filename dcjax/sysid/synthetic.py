@@ -173,7 +173,8 @@ def write_replay_log(path: str, vehicle: Vehicle, ctrl, track, trace, config: Si
     """A flight of `crazyflie_pid` (its `SetpointTrack` and trace) written as a NanoBench CSV at
     the track's sample times, after `ground_s` of rows on the ground with the motors off: the
     state, the setpoint, the motor PWM and the position loop's commands as the firmware would
-    log them, the onboard estimate equal to the truth. For round trips through `dcjax replay`."""
+    log them, the onboard estimate the truth plus the track's `estimate_error` (what the loop
+    flew on). For round trips through `dcjax replay`."""
     import csv
 
     from dcjax.model.crazyflie_pid import euler_degrees
@@ -201,6 +202,7 @@ def write_replay_log(path: str, vehicle: Vehicle, ctrl, track, trace, config: Si
         return np.where((idx < 0)[:, None], np.asarray(start)[None], out)
 
     pos, vel = state_at(tr.pos, track.start_pos), state_at(tr.vel, track.start_vel)
+    error = np.asarray(track.estimate_error)
     quat, omega = state_at(tr.quat, track.start_quat), state_at(tr.omega_b, track.start_omega)
     pwm = simulated_pwm(vehicle, ctrl, state_at(tr.command, tr.command[0]))
     tick_t, commands = position_commands(vehicle, ctrl, track, trace, config)
@@ -224,8 +226,10 @@ def write_replay_log(path: str, vehicle: Vehicle, ctrl, track, trace, config: Si
                "qw": q[0], "roll": float(rpy[0]), "pitch": float(rpy[1]), "yaw": float(rpy[2]),
                **dict(zip(VELOCITY, v)), **dict(zip(NANOBENCH["gyro"], w)),
                **dict(zip(NANOBENCH["acc"], (0.0, 0.0, 1.0))),
-               **dict(zip(NANOBENCH["motors"], m)), **dict(zip(ESTIMATE, p)),
-               **dict(zip(ESTIMATE_VELOCITY, v)), ESTIMATE_YAW: float(rpy[2]),
+               **dict(zip(NANOBENCH["motors"], m)),
+               **dict(zip(ESTIMATE, p + (0.0 if ground else error[i, :3]))),
+               **dict(zip(ESTIMATE_VELOCITY, v + (0.0 if ground else error[i, 3:]))),
+               ESTIMATE_YAW: float(rpy[2]),
                **dict(zip(SETPOINT, sp)), SETPOINT_YAW: np.degrees(yaw),
                **dict(zip(COMMANDS, c)), "pwr_pm_vbat": vbat}
         rows.append(row)

@@ -38,7 +38,8 @@ def flown(tmp_path_factory):
                               start_vel=jnp.zeros(3, F64),
                               start_quat=jnp.array([1.0, 0.0, 0.0, 0.0], F64),
                               start_omega=jnp.zeros(3, F64), stop=jnp.asarray(5.99, F64),
-                              start_position_integral=jnp.zeros(3, F64))
+                              start_position_integral=jnp.zeros(3, F64),
+                              estimate_error=jnp.zeros((600, 6), F64))
         config = capacities_for_all([v], SimConfig(duration=6.0, dtype="float64",
                                                    divergence_bound=5.0))
         _, trace = jax.jit(rollout_trace, static_argnames="config")(v, ctrl, track,
@@ -95,7 +96,8 @@ def climbed(tmp_path_factory):
                               start_vel=jnp.zeros(3, F64),
                               start_quat=jnp.array([1.0, 0.0, 0.0, 0.0], F64),
                               start_omega=jnp.zeros(3, F64), stop=jnp.asarray(7.99, F64),
-                              start_position_integral=jnp.zeros(3, F64))
+                              start_position_integral=jnp.zeros(3, F64),
+                              estimate_error=jnp.zeros((800, 6), F64))
         config = capacities_for_all([v], SimConfig(duration=8.0, dtype="float64",
                                                    divergence_bound=5.0))
         _, trace = jax.jit(rollout_trace, static_argnames="config")(v, ctrl, track,
@@ -139,6 +141,45 @@ def test_a_replay_from_mid_flight_starts_with_the_position_loops_memory(climbed,
     monkeypatch.setattr(replay_module, "start_memories", lambda *_: forgetful)
     (without,) = replay(spec, None, progress=False)["flights"]
     assert without["replay_error_m"] > 4 * record["replay_error_m"], without
+
+
+def test_the_position_loop_flies_on_the_logged_estimate(tmp_path):
+    """A flight whose onboard estimate is 5 cm off in x and 0.1 m/s off in y (the loop flies on
+    it, so the vehicle holds off its setpoint), logged with that estimate: replayed on the
+    logged estimate it reproduces itself; replayed on the state itself it misses by the
+    offset."""
+    with jax.enable_x64(True):
+        v = crazyflie(F64, thrust_to_weight=2.0)
+        ctrl = crazyflie_pid(F64)
+        times = np.arange(600) * 0.01
+        w = 2.0 * np.pi / 6.0
+        sp = np.stack([0.5 * np.cos(w * times), 0.5 * np.sin(w * times), np.ones_like(times)], -1)
+        error = np.tile([0.05, 0.0, 0.0, 0.0, 0.1, 0.0], (600, 1))
+        track = SetpointTrack(times=jnp.asarray(times), pos=jnp.asarray(sp),
+                              yaw=jnp.zeros(600, F64), start_pos=jnp.asarray(sp[0]),
+                              start_vel=jnp.zeros(3, F64),
+                              start_quat=jnp.array([1.0, 0.0, 0.0, 0.0], F64),
+                              start_omega=jnp.zeros(3, F64), stop=jnp.asarray(5.99, F64),
+                              start_position_integral=jnp.zeros(3, F64),
+                              estimate_error=jnp.asarray(error))
+        config = capacities_for_all([v], SimConfig(duration=6.0, dtype="float64",
+                                                   divergence_bound=5.0))
+        _, trace = jax.jit(rollout_trace, static_argnames="config")(v, ctrl, track,
+                                                                    config=config)
+        log = tmp_path / "estimated.csv"
+        write_replay_log(str(log), v, ctrl, track, trace, config)
+        plant = tmp_path / "plant.toml"
+        plant.write_text(vehicle_toml(v))
+    raw = {"vehicle": str(plant), "logs": {"flights": [str(log)]}}
+    (logged,) = replay(parse_replay(raw), None, progress=False)["flights"]
+    (none,) = replay(parse_replay({**raw, "estimate": "none"}), None,
+                     progress=False)["flights"]
+    assert logged["replay_error_m"] < 1e-3, logged
+    assert logged["attitude_cmd_rmse_deg"] < 0.05, logged
+    assert none["replay_error_m"] > 0.03, none
+    from dcjax.errors import DcjaxError
+    with pytest.raises(DcjaxError, match=r"estimate must be one of \['logged', 'none'\]"):
+        parse_replay({**raw, "estimate": "vicon"})
 
 
 def test_the_best_lag_recovers_a_known_shift():
