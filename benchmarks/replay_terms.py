@@ -5,7 +5,9 @@
 
 Re-flies the config's flights (no what-if) four ways: the plant with and without its drag
 (`drag_coeff`, identified from the accelerometer), each with the position loop flying on the
-logged onboard estimate (`estimate = "logged"`) and on the simulated state (`"none"`). Prints,
+logged onboard estimate (`estimate = "logged"`) and on the simulated state (`"none"`); then the
+config's own way with the plant's thrust ceiling (`thrust_to_weight`) 1 % lower and 1 % higher,
+to show how close the fast flights fly to it. Prints,
 per variant, how many re-flown flights meet each of replay's targets (ratio within 0.90–1.10,
 predicted lag within 50 ms of the measured, replay error at most a quarter of the measured
 RMSE) and each flight's numbers; writes them as JSON.
@@ -34,6 +36,11 @@ def summary(records: list[dict]) -> dict:
                         for r in fly}}
 
 
+def show(name: str, s: dict) -> None:
+    print(f"{name:28s} of {s['flown']} re-flown: ratio {s['ratio']}, lag {s['lag']}, "
+          f"replay error {s['replay_error']}; diverged {s['diverged'] or 'none'}")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="configs/replay_nanobench.toml")
@@ -55,8 +62,15 @@ def main(argv=None) -> int:
             records = replay(dataclasses.replace(spec, vehicle=vehicle, estimate=estimate), None,
                              progress=False)["flights"]
             out[name] = s = summary(records)
-            print(f"{name:28s} of {s['flown']} re-flown: ratio {s['ratio']}, lag {s['lag']}, "
-                  f"replay error {s['replay_error']}; diverged {s['diverged'] or 'none'}")
+            show(name, s)
+    for factor in (0.99, 1.01):
+        name = f"thrust ceiling x{factor:g}"
+        vehicle = dataclasses.replace(
+            spec.vehicle, thrust_to_weight=factor * float(spec.vehicle.thrust_to_weight))
+        records = replay(dataclasses.replace(spec, vehicle=vehicle), None,
+                         progress=False)["flights"]
+        out[name] = s = summary(records)
+        show(name, s)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(out, f, indent=2)
