@@ -23,32 +23,50 @@ from dcjax.sysid.synthetic import write_replay_log
 F64 = jnp.float64
 
 
+def _track(sp, start_pos, estimate_error=None) -> SetpointTrack:
+    """A held setpoint sampled at 100 Hz from rest at start_pos, level, with no position-loop
+    memory; the estimate's error (N, 6) the loop flies on (None: none)."""
+    n = sp.shape[0]
+    times = np.arange(n) * 0.01
+    error = np.zeros((n, 6)) if estimate_error is None else estimate_error
+    return SetpointTrack(times=jnp.asarray(times), pos=jnp.asarray(sp), yaw=jnp.zeros(n, F64),
+                         start_pos=jnp.asarray(start_pos, F64), start_vel=jnp.zeros(3, F64),
+                         start_quat=jnp.array([1.0, 0.0, 0.0, 0.0], F64),
+                         start_omega=jnp.zeros(3, F64), stop=jnp.asarray(times[-1], F64),
+                         start_position_integral=jnp.zeros(3, F64),
+                         estimate_error=jnp.asarray(error, F64))
+
+
+def _fly_and_log(track, folder, name):
+    """The track flown by crazyflie_pid on the preset at thrust to weight 2, written as a
+    NanoBench log after 0.5 s on the ground; (log, plant file, trace)."""
+    with jax.enable_x64(True):
+        v = crazyflie(F64, thrust_to_weight=2.0)
+        ctrl = crazyflie_pid(F64)
+        config = capacities_for_all([v], SimConfig(duration=track.times.shape[0] * 0.01,
+                                                   dtype="float64", divergence_bound=5.0))
+        _, trace = jax.jit(rollout_trace, static_argnames="config")(v, ctrl, track,
+                                                                    config=config)
+        log = folder / f"{name}.csv"
+        write_replay_log(str(log), v, ctrl, track, trace, config)
+        plant = folder / "plant.toml"
+        plant.write_text(vehicle_toml(v))
+    return log, plant, trace
+
+
+def _circle(n=600, radius=0.5, period=6.0, start_s=0.0):
+    """A circle at 1 m, begun after start_s (held at its start until then), sampled at 100 Hz."""
+    phase = np.maximum(np.arange(n) * 0.01 - start_s, 0.0) * 2.0 * np.pi / period
+    return np.stack([radius * np.cos(phase), radius * np.sin(phase), np.ones(n)], -1)
+
+
 @pytest.fixture(scope="module")
 def flown(tmp_path_factory):
     """A 6 s slow circle (r = 0.5 m, 6 s period) from its start at rest, setpoints at 100 Hz,
     flown by crazyflie_pid on the preset at thrust to weight 2, and its NanoBench log."""
-    with jax.enable_x64(True):
-        v = crazyflie(F64, thrust_to_weight=2.0)
-        ctrl = crazyflie_pid(F64)
-        times = np.arange(600) * 0.01
-        w = 2.0 * np.pi / 6.0
-        sp = np.stack([0.5 * np.cos(w * times), 0.5 * np.sin(w * times), np.ones_like(times)], -1)
-        track = SetpointTrack(times=jnp.asarray(times), pos=jnp.asarray(sp),
-                              yaw=jnp.zeros(600, F64), start_pos=jnp.asarray(sp[0]),
-                              start_vel=jnp.zeros(3, F64),
-                              start_quat=jnp.array([1.0, 0.0, 0.0, 0.0], F64),
-                              start_omega=jnp.zeros(3, F64), stop=jnp.asarray(5.99, F64),
-                              start_position_integral=jnp.zeros(3, F64),
-                              estimate_error=jnp.zeros((600, 6), F64))
-        config = capacities_for_all([v], SimConfig(duration=6.0, dtype="float64",
-                                                   divergence_bound=5.0))
-        _, trace = jax.jit(rollout_trace, static_argnames="config")(v, ctrl, track,
-                                                                    config=config)
-        folder = tmp_path_factory.mktemp("replay")
-        log = folder / "synthetic_circle.csv"
-        write_replay_log(str(log), v, ctrl, track, trace, config)
-        plant = folder / "plant.toml"
-        plant.write_text(vehicle_toml(v))
+    sp = _circle()
+    folder = tmp_path_factory.mktemp("replay")
+    log, plant, trace = _fly_and_log(_track(sp, sp[0]), folder, "synthetic_circle")
     return folder, log, plant, trace
 
 
@@ -83,30 +101,10 @@ def test_a_replayed_synthetic_flight_reproduces_itself(flown, tmp_path):
 @pytest.fixture(scope="module")
 def climbed(tmp_path_factory):
     """A flight that builds up position-loop memory before its circle: 2.5 s climbing from
-    0.3 m to a 1 m setpoint, then a 5.5 s circle; its trace, log and plant."""
-    with jax.enable_x64(True):
-        v = crazyflie(F64, thrust_to_weight=2.0)
-        ctrl = crazyflie_pid(F64)
-        times = np.arange(800) * 0.01
-        w = 2.0 * np.pi / 5.0
-        phase = np.maximum(times - 2.5, 0.0) * w
-        sp = np.stack([0.5 * np.cos(phase), 0.5 * np.sin(phase), np.ones_like(times)], -1)
-        track = SetpointTrack(times=jnp.asarray(times), pos=jnp.asarray(sp),
-                              yaw=jnp.zeros(800, F64), start_pos=jnp.array([0.5, 0.0, 0.3]),
-                              start_vel=jnp.zeros(3, F64),
-                              start_quat=jnp.array([1.0, 0.0, 0.0, 0.0], F64),
-                              start_omega=jnp.zeros(3, F64), stop=jnp.asarray(7.99, F64),
-                              start_position_integral=jnp.zeros(3, F64),
-                              estimate_error=jnp.zeros((800, 6), F64))
-        config = capacities_for_all([v], SimConfig(duration=8.0, dtype="float64",
-                                                   divergence_bound=5.0))
-        _, trace = jax.jit(rollout_trace, static_argnames="config")(v, ctrl, track,
-                                                                    config=config)
-        folder = tmp_path_factory.mktemp("climbed")
-        log = folder / "climbed.csv"
-        write_replay_log(str(log), v, ctrl, track, trace, config, ground_s=0.5)
-        plant = folder / "plant.toml"
-        plant.write_text(vehicle_toml(v))
+    0.3 m to a 1 m setpoint, then a 5.5 s circle (5 s period); its trace, log and plant."""
+    sp = _circle(n=800, period=5.0, start_s=2.5)
+    folder = tmp_path_factory.mktemp("climbed")
+    log, plant, trace = _fly_and_log(_track(sp, [0.5, 0.0, 0.3]), folder, "climbed")
     return folder, log, plant, trace, sp
 
 
@@ -148,28 +146,9 @@ def test_the_position_loop_flies_on_the_logged_estimate(tmp_path):
     it, so the vehicle holds off its setpoint), logged with that estimate: replayed on the
     logged estimate it reproduces itself; replayed on the state itself it misses by the
     offset."""
-    with jax.enable_x64(True):
-        v = crazyflie(F64, thrust_to_weight=2.0)
-        ctrl = crazyflie_pid(F64)
-        times = np.arange(600) * 0.01
-        w = 2.0 * np.pi / 6.0
-        sp = np.stack([0.5 * np.cos(w * times), 0.5 * np.sin(w * times), np.ones_like(times)], -1)
-        error = np.tile([0.05, 0.0, 0.0, 0.0, 0.1, 0.0], (600, 1))
-        track = SetpointTrack(times=jnp.asarray(times), pos=jnp.asarray(sp),
-                              yaw=jnp.zeros(600, F64), start_pos=jnp.asarray(sp[0]),
-                              start_vel=jnp.zeros(3, F64),
-                              start_quat=jnp.array([1.0, 0.0, 0.0, 0.0], F64),
-                              start_omega=jnp.zeros(3, F64), stop=jnp.asarray(5.99, F64),
-                              start_position_integral=jnp.zeros(3, F64),
-                              estimate_error=jnp.asarray(error))
-        config = capacities_for_all([v], SimConfig(duration=6.0, dtype="float64",
-                                                   divergence_bound=5.0))
-        _, trace = jax.jit(rollout_trace, static_argnames="config")(v, ctrl, track,
-                                                                    config=config)
-        log = tmp_path / "estimated.csv"
-        write_replay_log(str(log), v, ctrl, track, trace, config)
-        plant = tmp_path / "plant.toml"
-        plant.write_text(vehicle_toml(v))
+    sp = _circle()
+    error = np.tile([0.05, 0.0, 0.0, 0.0, 0.1, 0.0], (600, 1))
+    log, plant, _ = _fly_and_log(_track(sp, sp[0], error), tmp_path, "estimated")
     raw = {"vehicle": str(plant), "logs": {"flights": [str(log)]}}
     (logged,) = replay(parse_replay(raw), None, progress=False)["flights"]
     (none,) = replay(parse_replay({**raw, "estimate": "none"}), None,
