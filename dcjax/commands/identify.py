@@ -31,7 +31,6 @@ from dcjax.sysid.fit import (
     Fit,
     IdentifySpec,
     drag_estimate,
-    drag_of,
     estimates,
     fit_logs,
     fmt_estimate,
@@ -210,6 +209,9 @@ def fit_record(spec: IdentifySpec, fit: Fit) -> dict:
     entries = list(spec.train) + list(spec.test)
     n_logs = len(entries)
     inertia = np.asarray(unpack(spec, jnp.asarray(fit.theta), fit.scale0)[0].inertia)
+    mass = float(spec.vehicle.mass)
+    drags = ([drag_estimate(fit.data, [i], mass) for i in range(n_logs)]
+             if "drag_coeff" in spec.free else None)
     per_log = []
     for i, e in enumerate(entries):
         one = jax.tree.map(lambda x: np.asarray(x)[i:i + 1], fit.data)
@@ -218,20 +220,19 @@ def fit_record(spec: IdentifySpec, fit: Fit) -> dict:
                         "windows": int(fit.windows[i].start.shape[0]),
                         "command_shift_s": float(fit.windows[i].command_shift),
                         "estimates": (estimates(spec, fit.per_theta[i], fit.scales[i])
-                                      | drag_of(spec, fit.data, [i])),
+                                      | ({"drag_coeff": drags[i]["drag_coeff"]} if drags
+                                         else {})),
                         "nrmse": fit.scores.per_log_nrmse[i], "rmse": fit.scores.per_log_rmse[i],
                         "hold_nrmse": hold_nrmse(one, fit.norms[i]),
                         "bias": bias_record(fit.scores.bias[i], inertia)})
     train_est = [p["estimates"] for p in per_log if p["set"] == "train"]
     w = spec.windows
-    mass = float(spec.vehicle.mass)
-    drag = None if "drag_coeff" not in spec.free else {
+    drag = None if drags is None else {
         "kind": ("the accelerometer's body x, y against the body velocity: a_xy = −(c/m)·v_b,xy "
                  "+ a constant per log and axis; r2: the share of the readings' variance the "
                  "line explains"),
         "r2_train": drag_estimate(fit.data, range(fit.n_train), mass)["drag_r2"],
-        "r2_per_log": {e.label: drag_estimate(fit.data, [i], mass)["drag_r2"]
-                       for i, e in enumerate(entries)}}
+        "r2_per_log": {e.label: d["drag_r2"] for e, d in zip(entries, drags)}}
     return {
         "provenance": provenance(spec.raw, "identify"),
         "name": spec.name, "vehicle": spec.vehicle_label, "free": list(spec.free),

@@ -154,7 +154,7 @@ def load_replay(path: str) -> ReplaySpec:
 # ---- the batch ----------------------------------------------------------------------------------
 
 def setpoint_track(flight: ReplayFlight, n: int, position_integral,
-                   estimate: str = "logged") -> SetpointTrack:
+                   estimate: str) -> SetpointTrack:
     """The flight's setpoint from its segment's start (t = 0), padded to n samples by holding
     the last, its logged start state (Vicon pose and velocity, gyro rates; the position PIDs'
     integrals as `start_memories` finds them) and the estimate's error the loop flies on."""

@@ -81,8 +81,7 @@ def logged_position_loops(ctrl, histories, untils, rate_hz: float):
 
     def padded(h, t):
         rows = [held(h.t, x, t) for x in (h.setpoint, h.estimate, h.estimate_vel,
-                                          h.estimate_yaw)] if len(t) else [
-            np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)]
+                                          h.estimate_yaw)]
         pad = length - len(t)
         return [np.concatenate([np.zeros((pad,) + x.shape[1:]), x]) for x in rows]
 
