@@ -27,6 +27,7 @@ from dcjax.model.controllers import (
                                      mixer_dc,
                                      pos_dc,
 )
+from dcjax.model.crazyflie_mellinger import CrazyflieMellinger, crazyflie_mellinger
 from dcjax.model.crazyflie_pid import CrazyfliePid, crazyflie_pid, with_parameters
 from dcjax.model.trajectory import Trajectory, circle, figure_eight, hover, make_trajectory
 from dcjax.model.vehicle import Vehicle, crazyflie, intel_aero, make_vehicle
@@ -39,7 +40,8 @@ __version__ = "0.5.0"   # CHANGELOG.md names each release
 __all__ = [
     "CONTROLLER_LABELS", "CONTROLLER_NAMES", "Controller", "batch_summary", "DcjaxError",
     "GainSet", "Metrics", "SimConfig", "Trace", "Trajectory", "Vehicle", "casc_pid", "check_delays", "circle",
-    "comb_dc", "controller", "crazyflie", "CrazyfliePid", "crazyflie_pid", "diff_flat", "figure_eight", "hover", "intel_aero",
+    "comb_dc", "controller", "crazyflie", "CrazyflieMellinger", "crazyflie_mellinger", "CrazyfliePid",
+    "crazyflie_pid", "diff_flat", "figure_eight", "hover", "intel_aero",
     "lead_times", "load_vehicle", "make_trajectory", "make_vehicle", "mixer_dc", "pos_dc",
     "rollout", "rollout_batch", "rollout_trace", "simulate", "simulate_trace", "stack",
     "vehicle_toml", "with_parameters",

@@ -37,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -105,6 +106,9 @@ class CrazyfliePid:
         vbat: the battery voltage the loop flies at, V.
     """
 
+    name: ClassVar[str] = "crazyflie_pid"
+    parameters: ClassVar[dict] = PARAMETERS
+
     pos_kp: jax.Array
     pos_ki: jax.Array
     pos_kd: jax.Array
@@ -158,20 +162,24 @@ def crazyflie_pid(dtype=jnp.float32, **overrides) -> CrazyfliePid:
     return CrazyfliePid(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
 
 
-def with_parameters(ctrl: CrazyfliePid, params: dict) -> CrazyfliePid:
-    """ctrl with firmware-named parameters set ({"posCtlPid.xKp": 2.5, ...})."""
+def with_parameters(ctrl, params: dict):
+    """ctrl, a firmware controller (`CrazyfliePid` or `CrazyflieMellinger`), with parameters set
+    by their firmware names ({"posCtlPid.xKp": 2.5, ...}, {"ctrlMel.kp_xy": 0.5, ...}: each
+    controller's `PARAMETERS`). An unknown name is refused with the closest match, a value that
+    is not a finite number with its name."""
+    table, controller = type(ctrl).parameters, type(ctrl).name
     fields = {}
     for name, value in params.items():
-        if name not in PARAMETERS:
-            close = difflib.get_close_matches(name, PARAMETERS, n=1)
+        if name not in table:
+            close = difflib.get_close_matches(name, table, n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise DcjaxError(f"unknown crazyflie_pid parameter {name!r}{hint} (the firmware's "
-                             f"names: docs/model.md §4b)")
+            raise DcjaxError(f"unknown {controller} parameter {name!r}{hint} (the firmware's "
+                             f"names: docs/model.md)")
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(
                 value):
-            raise DcjaxError(f"crazyflie_pid parameter {name!r} = {value!r}: expected a finite "
+            raise DcjaxError(f"{controller} parameter {name!r} = {value!r}: expected a finite "
                              f"number")
-        field, axis = PARAMETERS[name]
+        field, axis = table[name]
         current = fields.get(field, getattr(ctrl, field))
         fields[field] = (jnp.asarray(value, current.dtype) if axis is None
                          else current.at[axis].set(value))
@@ -324,6 +332,11 @@ def rate_torques(ctrl: CrazyfliePid, rates_d, omega_b, state: PidState, rate_hz)
     return out * jnp.array([1.0, 1.0, -1.0], out.dtype), state
 
 
+# The power distribution and the plant's PWM map read only a controller's vbat and
+# battery_compensation, which both firmware controllers carry (CrazyfliePid and
+# crazyflie_mellinger.CrazyflieMellinger): `ctrl` below is either.
+
+
 def legacy_mix(thrust, torques):
     """powerDistributionLegacy: per motor (M1..M4) counts from thrust and (roll, pitch, yaw)."""
     r, p, y = 0.5 * torques[0], 0.5 * torques[1], torques[2]
@@ -338,7 +351,7 @@ def motor_voltage(counts):
     return (COMP_VOLTS_PER_GRAM2 * grams + COMP_VOLTS_PER_GRAM) * grams
 
 
-def battery_compensated(ctrl: CrazyfliePid, counts):
+def battery_compensated(ctrl, counts):
     """The PWM of thrust requests in counts: the compensation's motor voltage as a fraction of
     ctrl.vbat (motors.c) where it is on, the counts otherwise; negative counts are 0."""
     counts = jnp.maximum(counts, 0.0)
@@ -352,7 +365,7 @@ def power_cap(pwm):
     return jnp.maximum(pwm - excess, 0.0)
 
 
-def power_distribution(ctrl: CrazyfliePid, thrust, torques):
+def power_distribution(ctrl, thrust, torques):
     """The PWM of motors M1..M4 from thrust counts and the rate loop's commands."""
     return power_cap(battery_compensated(ctrl, legacy_mix(thrust, torques)))
 
@@ -364,7 +377,7 @@ def pwm_thrust_scale(vehicle: Vehicle, command_map: str = "forster2015"):
     return max_rotor_thrust(vehicle) / ((a2 * full + a1) * full + a0)
 
 
-def pwm_rotor_thrusts(vehicle: Vehicle, ctrl: CrazyfliePid, pwm):
+def pwm_rotor_thrusts(vehicle: Vehicle, ctrl, pwm):
     """The plant's rotor thrusts (dcjax rotor order), N, of motor PWM (M1..M4) at ctrl.vbat:
     the Förster map of PWM·vbat/vbat_ref, scaled to the vehicle's η_max."""
     a2, a1, a0 = COMMAND_MAPS["forster2015"]["coefficients"]
@@ -373,7 +386,7 @@ def pwm_rotor_thrusts(vehicle: Vehicle, ctrl: CrazyfliePid, pwm):
     return jnp.stack([thrust[i] for i in ROTOR_OF_MOTOR])
 
 
-def hover_counts(vehicle: Vehicle, ctrl: CrazyfliePid):
+def hover_counts(vehicle: Vehicle, ctrl):
     """The thrust counts (before the mix) at which the plant's four rotors carry its weight:
     the inverse of compensation and map, solved by bisection on [0, 65535]."""
     weight = vehicle.mass * GRAVITY
@@ -388,7 +401,7 @@ def hover_counts(vehicle: Vehicle, ctrl: CrazyfliePid):
         below = total(mid) < weight
         return (jnp.where(below, mid, lo), jnp.where(below, hi, mid)), None
 
-    zero = jnp.zeros((), ctrl.thrust_base.dtype)
+    zero = jnp.zeros((), ctrl.vbat.dtype)
     (lo, hi), _ = jax.lax.scan(step, (zero, zero + UINT16_MAX), length=40)
     return 0.5 * (lo + hi)
 

@@ -8,6 +8,7 @@ import numpy as np
 
 from dcjax.errors import DcjaxError
 from dcjax.model.controllers import Controller
+from dcjax.model.crazyflie_mellinger import CrazyflieMellinger
 from dcjax.model.crazyflie_pid import CrazyfliePid
 from dcjax.model.trajectory import Trajectory, peak_thrust_to_weight
 from dcjax.model.vehicle import Vehicle
@@ -16,7 +17,7 @@ from dcjax.sim.clock import SimConfig, check_delays
 from dcjax.sim.closed_loop import Metrics, Trace
 from dcjax.sim.validation import (
     validate_controller,
-    validate_crazyflie_pid,
+    validate_firmware_controller,
     validate_trajectory,
     validate_vehicle,
 )
@@ -51,8 +52,9 @@ def batch_summary(metrics: Metrics) -> dict:
 def _validate(vehicle, ctrl, traj, config):
     if not isinstance(vehicle, Vehicle):
         raise DcjaxError(f"vehicle must be a dcjax.Vehicle, got {type(vehicle).__name__}")
-    if not isinstance(ctrl, (Controller, CrazyfliePid)):
-        raise DcjaxError(f"controller must be a dcjax.Controller or dcjax.CrazyfliePid, got "
+    if not isinstance(ctrl, (Controller, CrazyfliePid, CrazyflieMellinger)):
+        raise DcjaxError(f"controller must be a dcjax.Controller, dcjax.CrazyfliePid or "
+                         f"dcjax.CrazyflieMellinger, got "
                          f"{type(ctrl).__name__}")
     if not isinstance(traj, Trajectory):
         raise DcjaxError(f"trajectory must be a dcjax.Trajectory, got {type(traj).__name__}")
@@ -65,14 +67,14 @@ def _validate(vehicle, ctrl, traj, config):
 def _validate_values(vehicle, ctrl, traj):
     """The values of a (possibly stacked) vehicle, controller of either kind and trajectory."""
     validate_vehicle(vehicle)
-    if isinstance(ctrl, CrazyfliePid):
-        validate_crazyflie_pid(ctrl, vehicle.position_hz)
+    if isinstance(ctrl, (CrazyfliePid, CrazyflieMellinger)):
+        validate_firmware_controller(ctrl, vehicle.position_hz)
     else:
         validate_controller(ctrl)
     validate_trajectory(traj)
 
 
-def simulate(vehicle: Vehicle, ctrl: Controller | CrazyfliePid, traj: Trajectory,
+def simulate(vehicle: Vehicle, ctrl: Controller | CrazyfliePid | CrazyflieMellinger, traj: Trajectory,
              config: SimConfig = SimConfig(), strict_feasibility: bool = False) -> Metrics:
     """Validate the inputs, then fly one rollout (jitted) and return its `Metrics`."""
     _validate(vehicle, ctrl, traj, config)
@@ -80,7 +82,7 @@ def simulate(vehicle: Vehicle, ctrl: Controller | CrazyfliePid, traj: Trajectory
     return runner.single_rollout_program(False)(vehicle, ctrl, traj, config=config)
 
 
-def simulate_trace(vehicle: Vehicle, ctrl: Controller | CrazyfliePid, traj: Trajectory,
+def simulate_trace(vehicle: Vehicle, ctrl: Controller | CrazyfliePid | CrazyflieMellinger, traj: Trajectory,
                    config: SimConfig = SimConfig(),
                    strict_feasibility: bool = False) -> tuple[Metrics, Trace]:
     """Like `simulate`, also returning the `Trace` (every physics step) for plots."""
@@ -89,7 +91,7 @@ def simulate_trace(vehicle: Vehicle, ctrl: Controller | CrazyfliePid, traj: Traj
     return runner.single_rollout_program(True)(vehicle, ctrl, traj, config=config)
 
 
-def rollout_batch(vehicles: Vehicle, ctrls: Controller | CrazyfliePid, trajs: Trajectory,
+def rollout_batch(vehicles: Vehicle, ctrls: Controller | CrazyfliePid | CrazyflieMellinger, trajs: Trajectory,
                   config: SimConfig = SimConfig(), devices=None,
                   chunk_size: int | None = None) -> Metrics:
     """Many rollouts in one compiled call: every leaf carries a leading batch axis (see `stack`).

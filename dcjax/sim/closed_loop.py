@@ -19,6 +19,8 @@ import jax.numpy as jnp
 
 from dcjax.model.attitude import AttitudeCommand, attitude_control
 from dcjax.model.controllers import Controller
+from dcjax.model.crazyflie_mellinger import CrazyflieMellinger, mellinger_step
+from dcjax.model.crazyflie_mellinger import initial_state as mellinger_initial_state
 from dcjax.model.crazyflie_pid import (
     DEG,
     CrazyfliePid,
@@ -235,14 +237,15 @@ def setup(vehicle: Vehicle, ctrl, traj: Trajectory, config: SimConfig):
 
     The vehicle starts exactly on the reference (position, velocity, attitude and rates from
     flatness, rotors at the thrust it needs) and the delay lines hold the reference's past
-    samples, so a rollout has no start-up transient. ctrl: a chapter `Controller` or the
-    firmware's `CrazyfliePid` (its start: `firmware_setup`).
+    samples, so a rollout has no start-up transient. ctrl: a chapter `Controller` or one of the
+    firmware's controllers, `CrazyfliePid` or `CrazyflieMellinger` (their start:
+    `firmware_setup`).
     """
     dtype = config.jnp_dtype
     vehicle, ctrl, traj = _cast(vehicle, dtype), _cast(ctrl, dtype), _cast(traj, dtype)
     loops = loop_structure(vehicle, config)
     consts = _constants(vehicle, config, loops)
-    if isinstance(ctrl, CrazyfliePid):
+    if isinstance(ctrl, FIRMWARE_CONTROLLERS):
         return (vehicle, ctrl, traj), firmware_setup(vehicle, ctrl, traj, config, loops,
                                                      consts), consts
     dt_mix, dt_pos = loops.dt_mixer, loops.dt_position
@@ -329,12 +332,54 @@ class FirmwareLaw:
         return u, rate_state, mixer_state
 
 
-def firmware_setup(vehicle: Vehicle, ctrl: CrazyfliePid, traj: Trajectory, config: SimConfig,
+class MellingerLaw:
+    """The Crazyflie firmware's Mellinger controller (`dcjax.model.crazyflie_mellinger`), whole
+    at the attitude rate (500 Hz) as the firmware runs it.
+
+    packet (position tick → attitude tick, through Δ_f): what the controller reads of the
+    setpoint and the estimate, sampled at the position rate (the onboard estimate of position
+    and velocity moves at about that rate): setpoint position, velocity, acceleration (m, m/s,
+    m/s², world), the estimate's position and velocity, and yaw_d°; command (attitude tick →
+    mixer): thrust counts and the (roll, pitch, yaw) commands, counts."""
+
+    @staticmethod
+    def position(vehicle, ctrl, traj, t, body, state, dt_pos):
+        ref = evaluate(traj, t)
+        pos, vel = observed_position_velocity(traj, t, body)
+        return jnp.concatenate([ref.pos, ref.vel, ref.acc, pos, vel, (ref.yaw * DEG)[None]]), state
+
+    @staticmethod
+    def attitude(ctrl, packet, body, state, dt_att):
+        thrust, torques, state = mellinger_step(
+            ctrl, packet[0:3], packet[15], packet[9:12], packet[12:15], body.quat, body.omega_b,
+            state, dt_att, setpoint_vel=packet[3:6], setpoint_acc=packet[6:9])
+        return jnp.concatenate([thrust[None], torques]), state
+
+    @staticmethod
+    def mixer(vehicle, ctrl, command, body, rate_state, mixer_state, consts, dt_mix):
+        pwm = power_distribution(ctrl, command[0], command[1:])
+        u = jnp.clip(pwm_rotor_thrusts(vehicle, ctrl, pwm), 0.0, consts.eta_max)
+        return u, rate_state, mixer_state
+
+
+FIRMWARE_CONTROLLERS = (CrazyfliePid, CrazyflieMellinger)
+
+
+def law_of(ctrl):
+    """What each loop tick computes for this controller (the same loops, delays and plant)."""
+    if isinstance(ctrl, CrazyflieMellinger):
+        return MellingerLaw
+    return FirmwareLaw if isinstance(ctrl, CrazyfliePid) else ChapterLaw
+
+
+def firmware_setup(vehicle: Vehicle, ctrl, traj: Trajectory, config: SimConfig,
                    loops, consts: Constants) -> Carry:
-    """The firmware cascade's start: on the reference, as the chapter's (a `SetpointTrack` at
-    its logged start state, its position integrators as the log held them); level packets at
-    the thrust counts that hover the plant; the z-velocity integrator already holding that
-    thrust above thrustBase, as in a steady flight; every other integrator at 0."""
+    """A firmware controller's start: on the reference, as the chapter's (a `SetpointTrack` at
+    its logged start state, its position integrators as the log held them), the motors at the
+    thrust counts that hover the plant. The PID cascade: level packets at those counts, the
+    z-velocity integrator already holding them above thrustBase, as in a steady flight, every
+    other integrator at 0. The Mellinger controller: packets of the start, its z integral
+    holding the hover thrust as far as its clamp allows (`crazyflie_mellinger.initial_state`)."""
     dtype = config.jnp_dtype
     zero = jnp.zeros((), dtype)
     position_integral = None
@@ -345,11 +390,22 @@ def firmware_setup(vehicle: Vehicle, ctrl: CrazyfliePid, traj: Trajectory, confi
     else:
         body0 = reference_body_state(traj, zero)
     hover = hover_counts(vehicle, ctrl)
-    yaw_at = lambda t: evaluate(traj, t).yaw * DEG  # noqa: E731
     times_f = -jnp.arange(config.position_delay_capacity).astype(dtype) * loops.dt_position
-    history_f = jax.vmap(lambda t: jnp.stack([zero, zero, hover, yaw_at(t)]))(times_f)
     u0 = pwm_rotor_thrusts(vehicle, ctrl, power_distribution(ctrl, hover, jnp.zeros(3, dtype)))
     history_eta = jnp.tile(u0, (config.mixer_delay_capacity, 1))
+    if isinstance(ctrl, CrazyflieMellinger):
+        past_body = ((lambda t: body0) if isinstance(traj, SetpointTrack)
+                     else (lambda t: reference_body_state(traj, t)))
+        history_f = jax.vmap(lambda t: MellingerLaw.position(
+            vehicle, ctrl, traj, t, past_body(t), (), loops.dt_position)[0])(times_f)
+        return _initial_carry(
+            config, loops, consts, body0, u0, history_f, history_eta, position_state=(),
+            rate_state=(), mixer_state=(),
+            attitude_state=mellinger_initial_state(ctrl, hover, position_integral,
+                                                   body0.omega_b),
+            command=jnp.stack([hover, zero, zero, zero]))
+    yaw_at = lambda t: evaluate(traj, t).yaw * DEG  # noqa: E731
+    history_f = jax.vmap(lambda t: jnp.stack([zero, zero, hover, yaw_at(t)]))(times_f)
     return _initial_carry(
         config, loops, consts, body0, u0, history_f, history_eta,
         position_state=initial_position_state(ctrl, hover, position_integral),
@@ -360,7 +416,7 @@ def firmware_setup(vehicle: Vehicle, ctrl: CrazyfliePid, traj: Trajectory, confi
 def _simulate(vehicle: Vehicle, ctrl, traj: Trajectory, config: SimConfig,
               record: bool, excitation=None):
     (vehicle, ctrl, traj), carry, consts = setup(vehicle, ctrl, traj, config)
-    law = FirmwareLaw if isinstance(ctrl, CrazyfliePid) else ChapterLaw
+    law = law_of(ctrl)
     dtype = config.jnp_dtype
     loops = loop_structure(vehicle, config)
     dt, dt_mix, dt_pos = config.dt, loops.dt_mixer, loops.dt_position

@@ -8,6 +8,7 @@ import numpy as np
 
 from dcjax.errors import DcjaxError, check_finite, check_nonnegative, check_positive
 from dcjax.model.controllers import Controller, lead_times
+from dcjax.model.crazyflie_mellinger import CrazyflieMellinger
 from dcjax.model.crazyflie_pid import UINT16_MAX, CrazyfliePid
 from dcjax.model.trajectory import Trajectory
 from dcjax.model.vehicle import Vehicle
@@ -64,15 +65,41 @@ def validate_crazyflie_pid(ctrl: CrazyfliePid, position_hz: float) -> None:
         if np.any(v >= 0.5 * position_hz):
             raise DcjaxError(f"crazyflie_pid.{name} = {v.tolist()} Hz: a D-filter cut-off must "
                              f"be below half the position loop's {position_hz:g} Hz (0: off)")
-    vbat = check_finite("crazyflie_pid.vbat", np.asarray(ctrl.vbat))
+    validate_battery(ctrl, "crazyflie_pid")
+
+
+def validate_battery(ctrl, controller: str) -> None:
+    """A firmware controller's battery: above the firmware's 2 V sanity floor, compensation 0
+    or 1."""
+    vbat = check_finite(f"{controller}.vbat", np.asarray(ctrl.vbat))
     if np.any(vbat < 2.0):
-        raise DcjaxError(f"crazyflie_pid.vbat = {vbat.tolist()} V: below the firmware's 2 V "
+        raise DcjaxError(f"{controller}.vbat = {vbat.tolist()} V: below the firmware's 2 V "
                          f"floor for battery compensation")
-    comp = check_finite("crazyflie_pid.battery_compensation",
+    comp = check_finite(f"{controller}.battery_compensation",
                         np.asarray(ctrl.battery_compensation))
     if not np.all((comp == 0) | (comp == 1)):
-        raise DcjaxError(f"crazyflie_pid.battery_compensation is a switch and must be 0 or 1, "
+        raise DcjaxError(f"{controller}.battery_compensation is a switch and must be 0 or 1, "
                          f"got {comp.tolist()}")
+
+
+def validate_crazyflie_mellinger(ctrl: CrazyflieMellinger) -> None:
+    """The Mellinger controller's values: non-negative gains and integral ranges, a positive
+    mass and massThrust, and its battery (`validate_battery`)."""
+    for name in ("mass", "mass_thrust"):
+        check_positive(f"crazyflie_mellinger.{name}", np.asarray(getattr(ctrl, name)))
+    for name in ("kp_xy", "kd_xy", "ki_xy", "i_range_xy", "kp_z", "kd_z", "ki_z", "i_range_z",
+                 "kR_xy", "kw_xy", "ki_m_xy", "i_range_m_xy", "kR_z", "kw_z", "ki_m_z",
+                 "i_range_m_z", "kd_omega_rp"):
+        check_nonnegative(f"crazyflie_mellinger.{name}", np.asarray(getattr(ctrl, name)))
+    validate_battery(ctrl, "crazyflie_mellinger")
+
+
+def validate_firmware_controller(ctrl, position_hz: float) -> None:
+    """Either firmware controller's values."""
+    if isinstance(ctrl, CrazyflieMellinger):
+        validate_crazyflie_mellinger(ctrl)
+    else:
+        validate_crazyflie_pid(ctrl, position_hz)
 
 
 def validate_trajectory(traj: Trajectory) -> None:
