@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+import warnings
 
 from dcjax import __version__  # the package is imported already: this module lives in it
 
@@ -294,6 +295,8 @@ def main(argv=None) -> int:
 
     # like Ctrl-C: finished chunks stay on disk; the caller's handler comes back afterwards
     previous = signal.signal(signal.SIGTERM, _terminate)
+    shown = warnings.showwarning
+    warnings.showwarning = _show_warning
     try:
         return args.func(args)
     except DcjaxError as exc:
@@ -304,6 +307,12 @@ def main(argv=None) -> int:
         return 130
     finally:
         signal.signal(signal.SIGTERM, previous)
+        warnings.showwarning = shown
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """A library warning on the command line: one `dcjax: warning:` line."""
+    print(f"dcjax: warning: {message}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -2,17 +2,20 @@
 the prediction with what the vehicle did (docs/replay.md).
 
 Each flight's logged setpoint becomes a `SetpointTrack` (held from sample to sample, as the
-firmware holds a setpoint) that starts from the logged state; every flight is re-flown by
-`crazyflie_pid` on the config's plant in one vmapped batch. Outputs: replay.json (one record
-per flight), replay.md (a table) and one PNG per flight.
+firmware holds a setpoint) that starts from the logged state; every flight is re-flown by its
+firmware controller (`crazyflie_pid` or `crazyflie_mellinger`) on the config's plant, the
+flights of each controller in one vmapped batch. Outputs: replay.json (one record per flight),
+replay.md (a table) and one PNG per flight.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import os
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +32,7 @@ from dcjax.commands.outputs import (
 )
 from dcjax.commands.sizing import DEFAULT_MAX_MEMORY_GB, Size, check_size, forward_size
 from dcjax.errors import DcjaxError, check_keys, show
+from dcjax.model import crazyflie_mellinger as mel
 from dcjax.model import crazyflie_pid as fw
 from dcjax.model.trajectory import SetpointTrack
 from dcjax.model.vehicle import Vehicle, scale_delays
@@ -37,11 +41,12 @@ from dcjax.sim.clock import SimConfig, capacities_for_all
 from dcjax.sim.closed_loop import stack
 from dcjax.sim.firmware_trace import (
     held,
+    logged_mellinger_integrals,
     logged_position_loops,
     position_commands,
     simulated_pwm,
 )
-from dcjax.sim.validation import validate_crazyflie_pid
+from dcjax.sim.validation import validate_crazyflie_mellinger, validate_crazyflie_pid
 from dcjax.sysid.replaylog import ReplayFlight, load_replay_flight
 
 TOP_KEYS = {"name", "vehicle", "controller", "gains", "format", "estimate", "logs", "whatif"}
@@ -52,7 +57,11 @@ ESTIMATES = ("logged", "none")
 WHATIF_AXES = {"position_delay": "s added to Δ_f", "mixer_delay": "s added to Δ_η",
                "delay_scale": "× Δ_f, Δ_η and 1/λ_η", "motor_time_constant": "s added to 1/λ_η"}
 GROWTH = 1.10                # "grows by 10 %"
-CONTROLLERS = ("crazyflie_pid",)
+# The firmware controllers a replay flies; "from_log": the one each log shows
+# (`replaylog.logged_controller`).
+CONTROLLERS = ("crazyflie_pid", "crazyflie_mellinger", "from_log")
+NOT_LOGGED = ("the Mellinger controller's commands are not in the log (its controller log "
+              "group belongs to the PID cascade)")
 MAX_LAG_S = 1.5              # the best time shift is searched over [0, MAX_LAG_S] s
 LAG_STEP_S = 0.01
 
@@ -62,29 +71,44 @@ class ReplaySpec:
     name: str
     vehicle_label: str
     vehicle: Vehicle
-    gains: fw.CrazyfliePid
+    gains: dict            # controller name → its gains (CrazyfliePid, CrazyflieMellinger)
     gains_source: str
+    controller: str
     fmt: str
     estimate: str
     flights: tuple
+    flight_controllers: tuple   # per flight: a CONTROLLERS name
     whatif: dict
     raw: dict
 
 
-def parse_gains(value, config_dir: str) -> tuple[fw.CrazyfliePid, str]:
+def parse_gains(value, config_dir: str) -> tuple[dict, str]:
     """`gains`: absent (the firmware's defaults), a TOML file or a table of firmware-named
-    parameters (docs/model.md §4b)."""
-    base = fw.crazyflie_pid(jnp.float64)
+    parameters of either controller (posCtlPid.xKp, ..., ctrlMel.kp_xy, ...; docs/model.md):
+    {controller name: its gains}, each with the parameters that name it."""
     if value is None:
-        return base, "firmware defaults"
-    if isinstance(value, str):
+        table, source = {}, "firmware defaults"
+    elif isinstance(value, str):
         path = value if os.path.isabs(value) else os.path.join(config_dir, value)
-        table = read_toml(path, "gains file")
-        return fw.with_parameters(base, _flatten(table)), value
-    if isinstance(value, dict):
-        return fw.with_parameters(base, _flatten(value)), "the config's [gains] table"
-    raise DcjaxError(f"gains must be a gains file path or a table of firmware parameters, got "
-                     f"{show(value)}")
+        table, source = _flatten(read_toml(path, "gains file")), value
+    elif isinstance(value, dict):
+        table, source = _flatten(value), "the config's [gains] table"
+    else:
+        raise DcjaxError(f"gains must be a gains file path or a table of firmware parameters, "
+                         f"got {show(value)}")
+    bases = {"crazyflie_pid": fw.crazyflie_pid(jnp.float64),
+             "crazyflie_mellinger": mel.crazyflie_mellinger(jnp.float64)}
+    known = {name for base in bases.values() for name in type(base).parameters}
+    unknown = [name for name in table if name not in known]
+    if unknown:
+        close = difflib.get_close_matches(unknown[0], known, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise DcjaxError(f"unknown firmware parameter {unknown[0]!r} in gains{hint} (the "
+                         f"names of crazyflie_pid and crazyflie_mellinger: docs/model.md)")
+    gains = {name: fw.with_parameters(base, {k: v for k, v in table.items()
+                                             if k in type(base).parameters})
+             for name, base in bases.items()}
+    return gains, source
 
 
 def _flatten(table: dict, prefix: str = "") -> dict:
@@ -103,12 +127,10 @@ def parse_replay(raw: dict, name: str = "replay", config_dir: str = ".") -> Repl
     check_keys("replay config", raw, TOP_KEYS)
     label, vehicle = parse_vehicle("vehicle", raw.get("vehicle", "crazyflie"), config_dir,
                                    dtype=jnp.float64)
-    controller = raw.get("controller", "crazyflie_pid")
-    if controller not in CONTROLLERS:
-        raise DcjaxError(f"controller must be one of {list(CONTROLLERS)} (a replay flies the "
-                         f"vehicle's own firmware controller), got {show(controller)}")
+    controller = parse_controller("controller", raw.get("controller", "crazyflie_pid"))
     gains, source = parse_gains(raw.get("gains"), config_dir)
-    validate_crazyflie_pid(gains, vehicle.position_hz)
+    validate_crazyflie_pid(gains["crazyflie_pid"], vehicle.position_hz)
+    validate_crazyflie_mellinger(gains["crazyflie_mellinger"])
     fmt = raw.get("format", "nanobench")
     estimate = raw.get("estimate", "logged")
     if estimate not in ESTIMATES:
@@ -119,13 +141,30 @@ def parse_replay(raw: dict, name: str = "replay", config_dir: str = ".") -> Repl
     if not isinstance(logs, dict) or "flights" not in logs:
         raise DcjaxError("replay config needs a [logs] table with flights = [...]")
     check_keys("[logs]", logs, {"flights"})
-    flights = parse_log_entries("logs.flights", logs["flights"], config_dir)
+    entries = logs["flights"]
+    if not isinstance(entries, list):
+        raise DcjaxError(f"logs.flights must be a list of log paths or {{path, start, stop, "
+                         f"controller}} tables, got {show(entries)}")
+    per_flight = [parse_controller(f"logs.flights[{i}].controller", e["controller"])
+                  if isinstance(e, dict) and "controller" in e else controller
+                  for i, e in enumerate(entries)]
+    flights = parse_log_entries("logs.flights", [
+        {k: v for k, v in e.items() if k != "controller"} if isinstance(e, dict) else e
+        for e in entries], config_dir)
     if not flights:
         raise DcjaxError("logs.flights is empty: give at least one flight log")
     return ReplaySpec(name=raw.get("name", name), vehicle_label=label, vehicle=vehicle,
-                      gains=gains, gains_source=source, fmt=fmt, estimate=estimate,
-                      flights=flights,
+                      gains=gains, gains_source=source, controller=controller, fmt=fmt,
+                      estimate=estimate, flights=flights, flight_controllers=tuple(per_flight),
                       whatif=parse_whatif(raw.get("whatif", {})), raw=raw)
+
+
+def parse_controller(where: str, value) -> str:
+    if value not in CONTROLLERS:
+        raise DcjaxError(f"{where} must be one of {list(CONTROLLERS)} (a replay flies the "
+                         f"vehicle's own firmware controller; from_log: the one each log "
+                         f"shows), got {show(value)}")
+    return value
 
 
 def parse_whatif(table) -> dict:
@@ -205,17 +244,32 @@ def whatif_vehicle(vehicle: Vehicle, axis: str, value: float) -> Vehicle:
     return dataclasses.replace(vehicle, motor_gain=1.0 / (1.0 / vehicle.motor_gain + value))
 
 
-def start_memories(spec: ReplaySpec, flights: list[ReplayFlight]) -> list[dict]:
-    """The position loop's memory at each segment's start: the loop flown on the logged
-    estimate and setpoint from its last reset (`firmware_trace.logged_position_loops`). Its
-    integrals carry what the flight had built up before the segment (as a take-off's overshoot,
-    still being worked off); they count position error alone, so they carry over to any plant.
-    The velocity integrators, which hold what the plant needs (its hover thrust, its trims),
-    start at the plant's own hover instead. Also: how closely the recomputed loop matches the
-    logged commands over the history, a check of the loop and of the reconstruction."""
-    loops = logged_position_loops(spec.gains, [f.history for f in flights],
-                                  [f.t[0] for f in flights], spec.vehicle.position_hz)
+def start_memories(spec: ReplaySpec, controller: str,
+                   flights: list[ReplayFlight]) -> list[dict]:
+    """Each controller's memory at each segment's start, recomputed from the log since its last
+    reset. The PID cascade: its position loop flown on the logged estimate and setpoint
+    (`firmware_trace.logged_position_loops`); its position integrals carry what the flight had
+    built up before the segment (as a take-off's overshoot, still being worked off), and they
+    count position error alone, so they carry over to any plant. The velocity integrators,
+    which hold what the plant needs (its hover thrust, its trims), start at the plant's own
+    hover instead. Also: how closely the recomputed loop matches the logged commands over the
+    history, a check of the loop and of the reconstruction. The Mellinger controller: its
+    position integrals (`firmware_trace.logged_mellinger_integrals`), its attitude integrals
+    at 0 (the plant's own trim); its commands are not logged, so there is no such check."""
+    untils = [f.t[0] for f in flights]
+    histories = [f.history for f in flights]
+    gains = spec.gains[controller]
     records = []
+    if controller == "crazyflie_mellinger":
+        integrals = logged_mellinger_integrals(gains, histories, untils,
+                                               spec.vehicle.attitude_hz)
+        for f, integral in zip(flights, integrals):
+            records.append({"from_s": float(f.history.t[0]) if len(f.history.t) else untils[0],
+                            "position_integral": [float(x) for x in integral],
+                            "attitude_cmd_rmse_deg": None, "thrust_cmd_rmse": None,
+                            "commands_not_logged": NOT_LOGGED})
+        return records
+    loops = logged_position_loops(gains, histories, untils, spec.vehicle.position_hz)
     for f, (state, ticks, commands) in zip(flights, loops):
         record = {"from_s": float(f.history.t[0]) if len(ticks) else float(f.t[0]),
                   "position_integral": [float(x) for x in np.asarray(state.pos.integ)],
@@ -228,13 +282,18 @@ def start_memories(spec: ReplaySpec, flights: list[ReplayFlight]) -> list[dict]:
     return records
 
 
-def fly(spec: ReplaySpec, flights: list[ReplayFlight]):
-    """Every flight re-flown in one batch: (config, ctrls, tracks, memories, metrics, traces;
-    NumPy)."""
+def flight_gains(spec: ReplaySpec, controller: str, flights: list[ReplayFlight]) -> list:
+    """The controller's gains for each flight, flown at the flight's mean battery voltage."""
+    return [dataclasses.replace(spec.gains[controller],
+                                vbat=jnp.asarray(float(np.mean(f.vbat)))) for f in flights]
+
+
+def fly(spec: ReplaySpec, controller: str, flights: list[ReplayFlight]):
+    """The flights of one controller re-flown in one batch: (config, ctrls, tracks, memories,
+    metrics, traces; NumPy)."""
     n = max(f.t.shape[0] for f in flights)
-    ctrls = [dataclasses.replace(spec.gains, vbat=jnp.asarray(float(np.mean(f.vbat))))
-             for f in flights]
-    memories = start_memories(spec, flights)
+    ctrls = flight_gains(spec, controller, flights)
+    memories = start_memories(spec, controller, flights)
     tracks = [setpoint_track(f, n, m["position_integral"], spec.estimate)
               for f, m in zip(flights, memories)]
     vehicles = [spec.vehicle] * len(flights)
@@ -310,23 +369,20 @@ def flight_record(spec: ReplaySpec, flight: ReplayFlight, ctrl, track, trace,
     predicted = rms(sim_pos - flight.setpoint)
     pwm = simulated_pwm(spec.vehicle, ctrl, sampled(np.asarray(trace.t),
                                                     np.asarray(trace.command), t))
-    tick_t, commands = position_commands(spec.vehicle, ctrl, track, trace, config)
-    cmd = held(tick_t, commands, t)
-    logged = flight.commands
-    thrust_std = float(np.std(logged[:, 2]))
-    return {
-        "log": os.path.splitext(os.path.basename(flight.path))[0], "path": flight.path,
+    record = {
+        "log": log_name(flight), "path": flight.path, "controller": flight.controller,
+        "logged_controller": flight.logged_controller,
         "segment_s": list(flight.segment_s), "samples": len(t),
+        "dropout_s": flight.dropout_s,
         "measured_rmse_m": measured, "predicted_rmse_m": predicted,
         "ratio": predicted / measured,
         "replay_error_m": rms(sim_pos - flight.pos),
         "measured_lag_s": best_lag(t, flight.setpoint, flight.pos),
         "predicted_lag_s": best_lag(t, flight.setpoint, sim_pos),
+        "measured_z_offset_m": float(np.mean(flight.pos[:, 2] - flight.setpoint[:, 2])),
+        "predicted_z_offset_m": float(np.mean(sim_pos[:, 2] - flight.setpoint[:, 2])),
         "pwm_nrmse": rms((pwm - flight.motors).ravel()) / float(np.std(flight.motors)),
-        "attitude_cmd_rmse_deg": rms((cmd[:, :2] - logged[:, :2]).ravel()),
-        "thrust_cmd_nrmse": rms(cmd[:, 2] - logged[:, 2]) / thrust_std if thrust_std else None,
-        "thrust_cmd_mean": {"predicted": float(np.mean(cmd[:, 2])),
-                            "logged": float(np.mean(logged[:, 2]))},
+        "attitude_cmd_rmse_deg": None, "thrust_cmd_nrmse": None, "thrust_cmd_mean": None,
         "vbat_mean_V": float(ctrl.vbat),
         "estimate_error_rms": {"position_m": rms(flight.estimate - flight.pos),
                                "velocity_mps": rms(flight.estimate_vel - flight.vel)},
@@ -334,24 +390,46 @@ def flight_record(spec: ReplaySpec, flight: ReplayFlight, ctrl, track, trace,
         "_plot": {"t": t, "setpoint": flight.setpoint, "measured": flight.pos,
                   "predicted": sim_pos},
     }
+    if flight.controller == "crazyflie_mellinger":
+        record["commands_not_logged"] = NOT_LOGGED
+        return record
+    tick_t, commands = position_commands(spec.vehicle, ctrl, track, trace, config)
+    cmd = held(tick_t, commands, t)
+    logged = flight.commands
+    thrust_std = float(np.std(logged[:, 2]))
+    record["attitude_cmd_rmse_deg"] = rms((cmd[:, :2] - logged[:, :2]).ravel())
+    record["thrust_cmd_nrmse"] = rms(cmd[:, 2] - logged[:, 2]) / thrust_std if thrust_std else None
+    record["thrust_cmd_mean"] = {"predicted": float(np.mean(cmd[:, 2])),
+                                 "logged": float(np.mean(logged[:, 2]))}
+    return record
+
+
+def log_name(flight: ReplayFlight) -> str:
+    return os.path.splitext(os.path.basename(flight.path))[0]
 
 
 def excluded_record(flight: ReplayFlight) -> dict:
-    return {"log": os.path.splitext(os.path.basename(flight.path))[0], "path": flight.path,
+    return {"log": log_name(flight), "path": flight.path, "controller": flight.controller,
+            "logged_controller": flight.logged_controller,
             "segment_s": list(flight.segment_s), "samples": len(flight.t),
+            "dropout_s": flight.dropout_s,
             "measured_rmse_m": None, "predicted_rmse_m": None, "ratio": None,
             "replay_error_m": None, "measured_lag_s": None, "predicted_lag_s": None,
+            "measured_z_offset_m": None, "predicted_z_offset_m": None,
             "pwm_nrmse": None, "attitude_cmd_rmse_deg": None, "thrust_cmd_nrmse": None,
             "diverged_at_s": None, "start_memory": None, "excluded": flight.excluded}
 
 
 # ---- outputs ------------------------------------------------------------------------------------
 
-COLUMNS = [("log", "flight", "{}"), ("measured_rmse_m", "measured RMSE (m)", "{:.3f}"),
+COLUMNS = [("log", "flight", "{}"), ("controller", "controller", "{}"),
+           ("measured_rmse_m", "measured RMSE (m)", "{:.3f}"),
            ("predicted_rmse_m", "predicted RMSE (m)", "{:.3f}"), ("ratio", "ratio", "{:.2f}"),
            ("replay_error_m", "replay error (m)", "{:.3f}"),
            ("measured_lag_s", "measured lag (s)", "{:.2f}"),
            ("predicted_lag_s", "predicted lag (s)", "{:.2f}"),
+           ("measured_z_offset_m", "measured z offset (m)", "{:+.3f}"),
+           ("predicted_z_offset_m", "predicted z offset (m)", "{:+.3f}"),
            ("pwm_nrmse", "PWM NRMSE", "{:.2f}"),
            ("attitude_cmd_rmse_deg", "roll/pitch cmd RMSE (°)", "{:.2f}"),
            ("thrust_cmd_nrmse", "thrust cmd NRMSE", "{:.2f}")]
@@ -388,20 +466,29 @@ def whatif_table(records: list[dict], axes: dict) -> str:
 
 
 def plot_flight(record: dict, out_file: str):
+    """Top view, height and position errors of one replayed flight against its log."""
     from dcjax.commands.outputs import pyplot
 
     plt = pyplot()
     p = record["_plot"]
-    fig, (top, err) = plt.subplots(1, 2, figsize=(12, 5))
-    top.plot(p["setpoint"][:, 0], p["setpoint"][:, 1], color="0.6", lw=1.0, label="setpoint")
-    top.plot(p["measured"][:, 0], p["measured"][:, 1], color="C0", lw=1.2, label="measured (Vicon)")
-    top.plot(p["predicted"][:, 0], p["predicted"][:, 1], color="C1", lw=1.2, ls="--",
-             label="predicted (replay)")
+    fig, (top, height, err) = plt.subplots(1, 3, figsize=(16, 5),
+                                           gridspec_kw={"width_ratios": [1.0, 1.2, 1.2]})
+    styles = (("setpoint", "setpoint", dict(color="0.6", lw=1.0)),
+              ("measured", "measured (Vicon)", dict(color="C0", lw=1.2)),
+              ("predicted", "predicted (replay)", dict(color="C1", lw=1.2, ls="--")))
+    for key, label, style in styles:
+        top.plot(p[key][:, 0], p[key][:, 1], label=label, **style)
+        height.plot(p["t"], p[key][:, 2], label=label, **style)
     top.set_aspect("equal")
     top.set_xlabel("x (m)")
     top.set_ylabel("y (m)")
     top.legend(loc="upper right", fontsize=8)
-    top.set_title(f"{record['log']}: top view")
+    top.set_title(f"{record['log']} ({record['controller']}): top view")
+    height.set_xlabel("time in the segment (s)")
+    height.set_ylabel("z (m)")
+    height.set_title(f"height: mean z − setpoint {record['measured_z_offset_m']:+.3f} m "
+                     f"measured, {record['predicted_z_offset_m']:+.3f} m predicted", fontsize=9)
+    height.grid(alpha=0.3)
     err.plot(p["t"], np.linalg.norm(p["measured"] - p["setpoint"], axis=1), color="C0",
              label=f"measured − setpoint (RMSE {record['measured_rmse_m']:.3f} m)")
     err.plot(p["t"], np.linalg.norm(p["predicted"] - p["setpoint"], axis=1), color="C1",
@@ -430,27 +517,40 @@ def replay_size(spec: ReplaySpec, flights: list[ReplayFlight]) -> Size:
 
 def replay(spec: ReplaySpec, out_dir: str | None, progress: bool = True,
            max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> dict:
-    """Re-fly every flight; write replay.json, replay.md and the plots when out_dir."""
+    """Re-fly every flight; write replay.json, replay.md and the plots when out_dir.
+
+    A flight that cannot be re-flown is excluded with its reason (in its record, and as a
+    warning); the replay fails only when no flight is left."""
     say = Progress(progress).say
     started = time.perf_counter()
-    flights = [load_replay_flight(e.path, spec.fmt, e.start, e.stop) for e in spec.flights]
+    flights = [load_replay_flight(e.path, spec.fmt, e.start, e.stop, c)
+               for e, c in zip(spec.flights, spec.flight_controllers)]
     flown = [f for f in flights if f.excluded is None]
-    if flown:
-        check_size(f"the replay {spec.name!r}", replay_size(spec, flown), max_memory_gb)
+    if not flown:
+        raise DcjaxError(f"no flight of the replay {spec.name!r} can be re-flown: "
+                         + "; ".join(f"{log_name(f)}: {f.excluded}" for f in flights))
+    for f in flights:
+        if f.excluded is not None:
+            warnings.warn(f"{log_name(f)}: excluded: {f.excluded}", stacklevel=2)
+    check_size(f"the replay {spec.name!r}", replay_size(spec, flown), max_memory_gb)
+    groups: dict[str, list] = {}
+    for f in flown:
+        groups.setdefault(f.controller, []).append(f)
     say(f"replay {spec.name}: {len(flown)} of {len(flights)} flights on {spec.vehicle_label} "
-        f"with crazyflie_pid ({spec.gains_source}), flying on "
+        f"with " + " and ".join(f"{name} ({len(g)})" for name, g in groups.items())
+        + f" ({spec.gains_source}), flying on "
         + ("the logged estimate" if spec.estimate == "logged" else "the simulated state"))
     records = {}
-    if flown:
-        config, ctrls, tracks, memories, metrics, trace = fly(spec, flown)
-        for i, f in enumerate(flown):
+    for controller, group in groups.items():
+        config, ctrls, tracks, memories, metrics, trace = fly(spec, controller, group)
+        for i, f in enumerate(group):
             one = jax.tree.map(lambda x, i=i: x[i], trace)
             records[f.path] = flight_record(spec, f, ctrls[i], tracks[i], one, config)
             records[f.path]["start_memory"] = memories[i]
             at = float(metrics.diverged_at[i])
             records[f.path]["diverged_at_s"] = at if bool(metrics.diverged[i]) else None
         if spec.whatif:
-            for f, w in zip(flown, run_whatif(spec, flown, tracks, ctrls)):
+            for f, w in zip(group, run_whatif(spec, group, tracks, ctrls)):
                 records[f.path]["whatif"] = w
     ordered = [records[f.path] if f.excluded is None else excluded_record(f) for f in flights]
     seconds = time.perf_counter() - started
@@ -464,16 +564,16 @@ def replay(spec: ReplaySpec, out_dir: str | None, progress: bool = True,
             say(f"  {r['log']}: measured {r['measured_rmse_m']:.3f} m, predicted "
                 f"{r['predicted_rmse_m']:.3f} m (ratio {r['ratio']:.2f}), replay error "
                 f"{r['replay_error_m']:.3f} m, lag {r['measured_lag_s']:.2f} / "
-                f"{r['predicted_lag_s']:.2f} s")
+                f"{r['predicted_lag_s']:.2f} s, z offset {r['measured_z_offset_m']:+.3f} / "
+                f"{r['predicted_z_offset_m']:+.3f} m")
     result = {"provenance": provenance(spec.raw, "replay"), "name": spec.name,
-              "vehicle": spec.vehicle_label, "controller": "crazyflie_pid",
+              "vehicle": spec.vehicle_label, "controller": spec.controller,
               "gains": spec.gains_source, "estimate": spec.estimate, "seconds": seconds,
               "flights": [{k: v for k, v in r.items() if k != "_plot"} for r in ordered]}
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
         write_json(os.path.join(out_dir, "replay.json"), result)
-        text = (f"# replay {spec.name}: {spec.vehicle_label}, crazyflie_pid\n\n"
-                + replay_table(ordered))
+        text = (f"# replay {spec.name}: {spec.vehicle_label}\n\n" + replay_table(ordered))
         if spec.whatif:
             text += "\n## What if\n\n" + whatif_table(ordered, spec.whatif)
         atomic_write(os.path.join(out_dir, "replay.md"), text)

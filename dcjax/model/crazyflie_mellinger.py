@@ -152,6 +152,12 @@ def _xy_z(xy, z):
     return jnp.stack([xy, xy, z])
 
 
+def integrate_position_error(ctrl: CrazyflieMellinger, i_error, error, dt):
+    """The position integrals one tick on: ∫e_p + e_p·dt, clamped to ±i_range (xy, z), m·s."""
+    limit = _xy_z(ctrl.i_range_xy, ctrl.i_range_z)
+    return jnp.clip(i_error + error * dt, -limit, limit)
+
+
 def mellinger_force(ctrl: CrazyflieMellinger, setpoint_pos, pos, vel, i_error, dt,
                     setpoint_vel=None, setpoint_acc=None):
     """The desired force F (N, world, (3,)) and the new position integrals: F = m·a_sp +
@@ -160,8 +166,7 @@ def mellinger_force(ctrl: CrazyflieMellinger, setpoint_pos, pos, vel, i_error, d
     setpoint_vel = zero if setpoint_vel is None else setpoint_vel
     setpoint_acc = zero if setpoint_acc is None else setpoint_acc
     error = setpoint_pos - pos
-    limit = _xy_z(ctrl.i_range_xy, ctrl.i_range_z)
-    i_error = jnp.clip(i_error + error * dt, -limit, limit)
+    i_error = integrate_position_error(ctrl, i_error, error, dt)
     force = (ctrl.mass * (setpoint_acc + zero.at[2].set(GRAVITY))
              + _xy_z(ctrl.kp_xy, ctrl.kp_z) * error
              + _xy_z(ctrl.kd_xy, ctrl.kd_z) * (setpoint_vel - vel)

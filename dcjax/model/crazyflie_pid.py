@@ -22,8 +22,9 @@ read from:
 - `power_distribution` — the legacy X mix (power_distribution_quadrotor.c): per motor thrust ±
   roll/2 ± pitch/2 ± yaw; the battery compensation (motors.c, motorsCompensateBatteryVoltage: a
   count is a thrust request of count/65536·60 g, turned into the motor voltage
-  −0.0006239·g² + 0.088·g and then into the PWM fraction voltage / battery voltage); and the cap
-  that lowers all four by the largest excess over 65535 (powerDistributionCap), floored at 0.
+  −0.0006239·g² + 0.088·g, continued along its tangent above full scale, and then into the PWM
+  fraction voltage / battery voltage); and the cap that lowers all four by the largest excess
+  over 65535 (powerDistributionCap), floored at 0.
 - `pwm_rotor_thrusts` — the plant: PWM at the battery voltage through the Förster map, scaled so
   that full PWM gives the vehicle's η_max (`Vehicle.thrust_to_weight`).
 
@@ -346,9 +347,16 @@ def legacy_mix(thrust, torques):
 
 def motor_voltage(counts):
     """The motor voltage (V) the firmware's compensation asks for a thrust request in counts:
-    g = count/65536·60 grams, V = −0.0006239·g² + 0.088·g (motors.c)."""
+    g = count/65536·60 grams, V = −0.0006239·g² + 0.088·g (motors.c) up to full scale (65535
+    counts, 60 g, 3.03 V), and along that quadratic's tangent above it. The quadratic would
+    turn over at 70.5 g and ask less voltage for more thrust; the firmware's compensation asks
+    more (the NanoBench logs' motors reach 3.5 V, PWM·vbat/65535, in high-demand moments), and
+    a turnover feeds back: a motor that needs more thrust gets less (docs/model.md §4b)."""
     grams = counts / 65536.0 * COMP_GRAMS_FULL
-    return (COMP_VOLTS_PER_GRAM2 * grams + COMP_VOLTS_PER_GRAM) * grams
+    within = jnp.minimum(grams, COMP_GRAMS_FULL)
+    slope = 2.0 * COMP_VOLTS_PER_GRAM2 * COMP_GRAMS_FULL + COMP_VOLTS_PER_GRAM
+    return ((COMP_VOLTS_PER_GRAM2 * within + COMP_VOLTS_PER_GRAM) * within
+            + slope * jnp.maximum(grams - COMP_GRAMS_FULL, 0.0))
 
 
 def battery_compensated(ctrl, counts):

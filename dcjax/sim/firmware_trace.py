@@ -1,6 +1,6 @@
 """The Crazyflie firmware's loops recomputed (they are deterministic), in its own units: what they
-commanded along a simulated flight (the motor PWM, the position loop's attitude and thrust
-commands), as a flight log records them, and the position loop's memory at a logged segment's
+commanded along a simulated flight (the motor PWM, the PID position loop's attitude and thrust
+commands), as a flight log records them, and the controllers' memory at a logged segment's
 start, from the log's history (docs/replay.md)."""
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dcjax.model import crazyflie_mellinger as mel
 from dcjax.model import crazyflie_pid as fw
 from dcjax.model.pwm import COMMAND_MAPS, DEFAULT_VBAT_REF, command_for_thrust
 from dcjax.model.trajectory import HELD_TOL_S, SetpointTrack
@@ -105,3 +106,28 @@ def _position_loops(ctrl, setpoint, pos, vel, yaw, rate_hz):
         return jax.lax.scan(step, zero, (sp, p, v, y))
 
     return jax.vmap(flight)(setpoint, pos, vel, yaw)
+
+
+def logged_mellinger_integrals(ctrl, histories, untils, rate_hz: float):
+    """The Mellinger controller's position integrals (m·s, world, (3,) per flight) at each
+    `until` (s, a segment's start), from its reset at each history's first row: ∫(setpoint −
+    estimate) at its ticks (`rate_hz`, the attitude rate it runs at), on the logged setpoint and
+    onboard estimate held from row to row, clamped at every tick as the firmware clamps them
+    (`crazyflie_mellinger.integrate_position_error`). All flights in one batch; a shorter history is
+    padded at its front with ticks without error."""
+    ticks = [h.t[0] + np.arange(0.0, u - h.t[0] - 1e-9, 1.0 / rate_hz) if h.t.shape[0]
+             else np.zeros(0) for h, u in zip(histories, untils)]
+    length = max(max(len(t) for t in ticks), 1)
+    errors = np.stack([np.concatenate([np.zeros((length - len(t), 3)),
+                                       held(h.t, h.setpoint - h.estimate, t)])
+                       for h, t in zip(histories, ticks)])
+    return np.asarray(_mellinger_integrals(ctrl, jnp.asarray(errors, ctrl.mass.dtype),
+                                           rate_hz=rate_hz))
+
+
+@functools.partial(jax.jit, static_argnames="rate_hz")
+def _mellinger_integrals(ctrl, errors, rate_hz):
+    def step(integral, error):
+        return mel.integrate_position_error(ctrl, integral, error, 1.0 / rate_hz), None
+
+    return jax.vmap(lambda e: jax.lax.scan(step, jnp.zeros(3, errors.dtype), e)[0])(errors)

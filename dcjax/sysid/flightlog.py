@@ -65,6 +65,20 @@ LIMITS = {"gyro": (-35.0, 35.0, "rad/s (a 2000 deg/s gyro)"),
           "vbat": (2.5, 5.0, "V (one LiPo cell)")}
 QUAT_NORM_TOL = 1e-2
 MAX_ROWS_NAMED = 5
+# Onboard log dropouts (docs/identify.md): when a vehicle's onboard streams stop while motion
+# capture goes on, an aligner may fill the onboard columns by linear extrapolation (NanoBench's
+# do: motor commands then run past 0-65535). A live onboard stream (the noisy IMU, the motors in
+# flight, the estimate) never lies on one straight line in time for long: the gaps an aligner
+# bridges by interpolation last up to 0.3 s in the NanoBench logs. A run this long is a dropout.
+DROPOUT_S = 0.5
+# collinear: the slope changes by less than this fraction of the stream's typical slope change
+COLLINEAR_TOL = 1e-6
+# the onboard streams checked in a NanoBench log beyond gyro, accelerometer and motors
+NANOBENCH_ONBOARD = {
+    "estimate": ("est_stateEstimate_x", "est_stateEstimate_y", "est_stateEstimate_z",
+                 "est_stateEstimate_vx", "est_stateEstimate_vy", "est_stateEstimate_vz"),
+    "attitude": ("att_stateEstimate_roll", "att_stateEstimate_pitch", "att_stateEstimate_yaw"),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +95,8 @@ class FlightLog:
         quat: attitude, unit quaternion (w, x, y, z), body → world, (N, 4), or None.
         pos: position, world, m, (N, 3), or None.
         flight: (first, stop) rows of the longest run with every motor commanded (> 0).
+        dropout_s: where the log's onboard streams drop out (s from the first row,
+            `onboard_dropout`): the rows from there on are not in this FlightLog; None if none.
     """
 
     path: str
@@ -92,6 +108,7 @@ class FlightLog:
     quat: np.ndarray | None
     pos: np.ndarray | None
     flight: tuple
+    dropout_s: float | None = None
 
     def missing(self) -> tuple:
         """The optional channels this log lacks ("vbat", "quat", "pos")."""
@@ -146,6 +163,30 @@ def longest_run(mask) -> tuple[int, int]:
     return best
 
 
+def onboard_dropout(t, streams: dict) -> float | None:
+    """Where the first onboard dropout begins (s, on t's clock), or None: the first row of a run
+    of at least DROPOUT_S in which every column of one stream ((N, k) arrays, rows at times t)
+    lies on one straight line in time while one of them moves."""
+    t = np.asarray(t, np.float64)
+    if t.shape[0] < 3:
+        return None
+    first = None
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for values in streams.values():
+            values = np.asarray(values, np.float64).reshape(t.shape[0], -1)
+            slope = np.diff(values, axis=0) / np.diff(t)[:, None]
+            change = np.abs(np.diff(slope, axis=0))
+            typical = np.nanstd(slope, axis=0) + 1e-300
+            on_line = (np.all(change <= COLLINEAR_TOL * typical, axis=1)
+                       & np.any(np.abs(slope[1:]) > 1e-3 * typical, axis=1))
+            edges = np.flatnonzero(np.diff(np.r_[0, on_line.astype(int), 0])).reshape(-1, 2)
+            for a, b in edges:            # rows a .. b + 1 are collinear
+                if t[b + 1] - t[a] >= DROPOUT_S:
+                    first = t[a] if first is None else min(first, t[a])
+                    break
+    return None if first is None else float(first)
+
+
 def _kept_rows(path, t, start, stop):
     """Rows with start <= t - t[0] <= stop (all rows when both are None)."""
     keep = np.ones(t.shape, bool)
@@ -198,6 +239,16 @@ def load_log(path: str, fmt: str = "nanobench", columns: dict | None = None,
     data = {key: np.stack([_column(path, header, body, c) for c in cols], axis=-1)
             for key, cols in wanted.items()}
     keep = _kept_rows(path, data["t"][:, 0], start, stop)
+    dropout = onboard_dropout(data["t"][:, 0] - data["t"][0, 0], {
+        "imu": np.concatenate([data["gyro"], data["acc"]], axis=1), "motors": data["motors"],
+        **{name: np.stack([_column(path, header, body, c) for c in cols], axis=-1)
+           for name, cols in NANOBENCH_ONBOARD.items() if all(c in header for c in cols)}})
+    if dropout is not None:
+        keep &= data["t"][:, 0] - data["t"][0, 0] < dropout
+        if keep.sum() < 2:
+            raise DcjaxError(f"flight log {path!r}: its onboard streams drop out at "
+                             f"{dropout:.2f} s (the rows from there on lie on a straight line: "
+                             f"filled in, not logged), before the rows asked for")
     for key, cols in wanted.items():
         arr = data[key]
         for j, c in enumerate(cols):
@@ -234,7 +285,7 @@ def load_log(path: str, fmt: str = "nanobench", columns: dict | None = None,
                          f"with every motor command > 0 in {list(wanted['motors'])}")
     return FlightLog(path=path, t=t - t[0], gyro_b=data["gyro"], acc_b=data["acc"],
                      motors=data["motors"], vbat=data["vbat"][:, 0], quat=data["quat"],
-                     pos=data["pos"], flight=flight)
+                     pos=data["pos"], flight=flight, dropout_s=dropout)
 
 
 # A pose-less log's flight bridges all-motors-off gaps up to this long (s): an excitation cuts

@@ -14,7 +14,14 @@ import dataclasses
 import numpy as np
 
 from dcjax.errors import DcjaxError
-from dcjax.sysid.flightlog import NANOBENCH, _column, _read_csv, load_log
+from dcjax.sysid.flightlog import (
+    NANOBENCH,
+    NANOBENCH_ONBOARD,
+    _column,
+    _read_csv,
+    load_log,
+    onboard_dropout,
+)
 
 # NanoBench columns replay reads beyond the FlightLog's (firmware log names in the comments)
 SETPOINT = ("sp_ctrltarget_x", "sp_ctrltarget_y", "sp_ctrltarget_z")   # ctrltarget.x/y/z, m
@@ -23,27 +30,31 @@ VELOCITY = ("vx", "vy", "vz")                                           # Vicon,
 ESTIMATE = ("est_stateEstimate_x", "est_stateEstimate_y", "est_stateEstimate_z")
 ESTIMATE_VELOCITY = ("est_stateEstimate_vx", "est_stateEstimate_vy", "est_stateEstimate_vz")
 ESTIMATE_YAW = "att_stateEstimate_yaw"                                  # deg
-# controller.roll / .pitch: the attitude the position loop asks (deg, pitch in the firmware's
-# inverted sign); controller.cmd_thrust: the thrust command in counts (controller_pid.c)
+# controller.roll / .pitch: the attitude the PID's position loop asks (deg, pitch in the
+# firmware's inverted sign); controller.cmd_thrust: the thrust command in counts (controller_pid.c)
 COMMANDS = ("pid_controller_roll", "pid_controller_pitch", "pid_controller_cmd_thrust")
 
-# The segment rule (docs/replay.md): where the setpoint moves at cruise altitude.
-CRUISE_TOL_M = 0.05          # |setpoint z − cruise altitude| within this
+# The segment rule (docs/replay.md): after take-off, while the setpoint moves, before landing.
 MOVING_MPS = 0.05            # setpoint horizontal speed (0.5 s moving average) above this
+# ... with the setpoint height within the band it keeps while it moves (its 2nd to 98th
+# percentile there) widened by this: a setpoint that jumps out of it (a landing) ends the segment
+Z_BAND_TOL_M = 0.05
 BRIDGE_S = 1.0               # pauses shorter than this do not end the segment
 MIN_SEGMENT_S = 2.0
 ESTIMATE_LIMIT_M = 1.0       # onboard estimate and Vicon further apart than this: excluded
 AIRBORNE_M = 0.2             # above the first row's height: the vehicle flies
-# A thrust command of 0 on more than this share of the segment's rows with all motors running:
-# the PID cascade (which resets itself at a thrust command of 0) did not fly or log them.
-UNLOGGED_SHARE = 0.5
+# Which controller flew a log: the PID cascade updates its `controller` log group (roll, pitch,
+# yaw, cmd_thrust) at every tick; under any other controller the group stays at its last value
+# from before take-off. Changing on fewer than this share of the rows in flight: frozen.
+UPDATING_SHARE = 0.01
 
 
 @dataclasses.dataclass(frozen=True)
 class LoopHistory:
-    """What the position loop saw and commanded from its last reset to the segment's start:
-    controller_pid.c resets every PID while its thrust command is 0, so the rows after the last
-    such row before the segment hold all the loop's memory (SI units and degrees, NumPy).
+    """What the controller saw and commanded from its last reset to the segment's start: the
+    firmware's controllers reset every integral while their thrust command is 0 (the PID's is
+    logged; the Mellinger's is not, and is 0 while the motors are off), so the rows after the
+    last such row before the segment hold all the memory (SI units and degrees, NumPy).
 
     Attributes:
         t (M,) s from the log's first row; setpoint (M, 3) m; estimate, estimate_vel (M, 3) the
@@ -68,7 +79,11 @@ class ReplayFlight:
         motors (N, 4) PWM M1..M4; vbat (N,) V; setpoint (N, 3) m; setpoint_yaw (N,) rad;
         estimate, estimate_vel (N, 3) m and m/s, the onboard estimate, world; commands (N, 3)
         the logged roll and pitch (deg) and thrust (counts) commands.
-        history: the position loop's inputs and commands from its last reset to the segment's
+        controller: the firmware controller that re-flies it.
+        logged_controller: the controller the log shows (`logged_controller`).
+        dropout_s: where the onboard streams drop out (s, `flightlog.onboard_dropout`), or
+            None; no row from there on is read.
+        history: the controller's inputs and commands from its last reset to the segment's
             start (`LoopHistory`); None where the flight is excluded.
         excluded: None, or the reason the flight is not re-flown (a check on the log itself;
             its rows are then as logged, unchecked).
@@ -87,6 +102,9 @@ class ReplayFlight:
     estimate: np.ndarray
     estimate_vel: np.ndarray
     commands: np.ndarray
+    controller: str
+    logged_controller: str
+    dropout_s: float | None
     history: LoopHistory | None
     excluded: str | None
 
@@ -101,18 +119,22 @@ def _runs(mask):
 
 
 def moving_segment(t, setpoint, motors_on) -> tuple[int, int] | None:
-    """The rows where the setpoint moves at cruise altitude: cruise is the median setpoint
-    height while the motors run; moving is a horizontal setpoint speed over MOVING_MPS
-    (averaged over 0.5 s); pauses under BRIDGE_S are bridged; the longest such run. None if
-    there is none of MIN_SEGMENT_S."""
+    """The rows where the setpoint moves in flight: a horizontal setpoint speed over
+    MOVING_MPS (averaged over 0.5 s) with every motor running and the setpoint height inside
+    the band it keeps while it moves (Z_BAND_TOL_M), so take-off and landing are outside and a
+    path that climbs or dips (a trefoil, a helix) is inside; pauses under BRIDGE_S are
+    bridged; the longest such run. None if there is none of MIN_SEGMENT_S."""
     if not np.any(motors_on):
         return None
-    cruise = np.median(setpoint[motors_on, 2])
     speed = np.linalg.norm(np.gradient(setpoint[:, :2], t, axis=0), axis=1)
     width = max(int(round(0.5 / max(np.median(np.diff(t)), 1e-6))), 1)
     speed = np.convolve(speed, np.ones(width) / width, mode="same")
-    good = (np.abs(setpoint[:, 2] - cruise) < CRUISE_TOL_M) & (speed > MOVING_MPS) & motors_on
-    runs = _runs(good)
+    moving = (speed > MOVING_MPS) & motors_on
+    if not np.any(moving):
+        return None
+    low, high = np.percentile(setpoint[moving, 2], [2.0, 98.0])
+    runs = _runs(moving & (setpoint[:, 2] > low - Z_BAND_TOL_M)
+                 & (setpoint[:, 2] < high + Z_BAND_TOL_M))
     if not len(runs):
         return None
     merged = [list(runs[0])]
@@ -127,83 +149,142 @@ def moving_segment(t, setpoint, motors_on) -> tuple[int, int] | None:
     return int(a), int(b)
 
 
+def logged_controller(commands, in_flight) -> str:
+    """The firmware controller a NanoBench log shows: "crazyflie_pid" where its controller log
+    group (`COMMANDS`, (N, 3)) changes on at least UPDATING_SHARE of the rows in flight,
+    "crazyflie_mellinger" where it stays frozen (a frozen group shows a controller other than
+    the PID; of the firmware's, the NanoBench flights use the Mellinger)."""
+    rows = np.asarray(commands)[np.asarray(in_flight, bool)]
+    if rows.shape[0] < 2:
+        return "crazyflie_pid"
+    changed = np.any(np.diff(rows, axis=0) != 0, axis=1)
+    return "crazyflie_pid" if np.mean(changed) >= UPDATING_SHARE else "crazyflie_mellinger"
+
+
+CONTROLLER_WORDS = {"crazyflie_pid": "the PID cascade (its controller log group updates in "
+                                     "flight)",
+                    "crazyflie_mellinger": "a controller other than the PID, the Mellinger on "
+                                           "NanoBench (its controller log group stays frozen "
+                                           "in flight)"}
+
+
 def _rows_between(t, start, stop):
     a = int(np.searchsorted(t, start - 1e-9)) if start is not None else 0
     b = int(np.searchsorted(t, stop + 1e-9)) if stop is not None else len(t)
     return a, b
 
 
+def _check_bounds(path, t, start, stop):
+    """start < stop, both within the log's time span."""
+    span = f"the log spans 0 to {t[-1]:.3f} s"
+    for name, value in (("start", start), ("stop", stop)):
+        if value is not None and not 0.0 <= value <= t[-1]:
+            raise DcjaxError(f"flight log {path!r}: {name} = {value:g} s lies outside the log "
+                             f"({span})")
+    if start is not None and stop is not None and not start < stop:
+        raise DcjaxError(f"flight log {path!r}: start = {start:g} s must be before stop = "
+                         f"{stop:g} s")
+
+
 def load_replay_flight(path: str, fmt: str = "nanobench", start: float | None = None,
-                       stop: float | None = None) -> ReplayFlight:
-    """Read a flight's segment for replay. start/stop (s from the first row) override the
-    segment rule. A flight whose onboard estimate leaves Vicon by over ESTIMATE_LIMIT_M in the
-    segment is returned excluded; otherwise the segment's rows are checked as identify checks
-    a log (`load_log`). Raises DcjaxError for a format without setpoints, missing columns, a
-    flight that never leaves the ground and a segment with no moving setpoint."""
+                       stop: float | None = None,
+                       controller: str = "crazyflie_pid") -> ReplayFlight:
+    """Read a flight's segment for replay by `controller` ("crazyflie_pid",
+    "crazyflie_mellinger", or "from_log": the one the log shows, `logged_controller`).
+
+    start/stop (s from the first row, within the log) override the segment rule. The segment
+    ends before an onboard dropout (`flightlog.onboard_dropout`). A flight that cannot be
+    re-flown is returned excluded, with the reason: it never leaves the ground, has no moving
+    segment, drops out before its segment, was flown by a controller other than `controller`,
+    or its onboard estimate leaves Vicon by over ESTIMATE_LIMIT_M (or is not a number) in the
+    segment. Otherwise the segment's rows are checked as identify checks a log (`load_log`).
+    Raises DcjaxError for a format without setpoints, an unreadable file, missing columns and
+    start/stop outside the log."""
     if fmt != "nanobench":
         raise DcjaxError(f"replay needs a log with pose and position setpoints (NanoBench CSV); "
                          f"a {fmt!r} log has no setpoint channels")
     header, body = _read_csv(path)
-    needed = (("t", "px", "py", "pz") + NANOBENCH["motors"] + SETPOINT + (SETPOINT_YAW,)
-              + VELOCITY + ESTIMATE + ESTIMATE_VELOCITY + (ESTIMATE_YAW,) + COMMANDS)
+    needed = (("t", "px", "py", "pz") + NANOBENCH["motors"] + NANOBENCH["gyro"]
+              + NANOBENCH["acc"] + SETPOINT + (SETPOINT_YAW,) + VELOCITY + ESTIMATE
+              + ESTIMATE_VELOCITY + (ESTIMATE_YAW,) + COMMANDS)
     missing = [c for c in needed if c not in header]
     if missing:
         raise DcjaxError(f"flight log {path!r} lacks column(s) {missing}: replay needs the "
                          f"setpoints, the velocity, the onboard estimate and the controller's "
-                         f"commands")
+                         f"log group")
+    if len(body) < 2:
+        raise DcjaxError(f"flight log {path!r} has {len(body)} data row(s): a flight needs "
+                         f"more")
     col = lambda names: np.stack([_column(path, header, body, c) for c in names], -1)  # noqa: E731
     t = _column(path, header, body, "t")
     t = t - t[0]
+    _check_bounds(path, t, start, stop)
     pos, motors = col(("px", "py", "pz")), col(NANOBENCH["motors"])
     setpoint, velocity, commands = col(SETPOINT), col(VELOCITY), col(COMMANDS)
     estimate, estimate_vel = col(ESTIMATE), col(ESTIMATE_VELOCITY)
     yaw = np.radians(_column(path, header, body, SETPOINT_YAW))
-    on = np.all(motors > 0, axis=1)
+    dropout = onboard_dropout(t, {
+        "imu": col(NANOBENCH["gyro"] + NANOBENCH["acc"]), "motors": motors,
+        **{name: col(cols) for name, cols in NANOBENCH_ONBOARD.items()
+           if all(c in header for c in cols)}})
+    usable = t < dropout if dropout is not None else np.ones(t.shape, bool)
+    on = np.all(motors > 0, axis=1) & usable
+    shown = logged_controller(commands, on)
+    flown = shown if controller == "from_log" else controller
+
+    def result(rows, excluded, history=None, log=None):
+        quat, gyro, vbat = ((log.quat, log.gyro_b, log.vbat) if log is not None else
+                            (col(NANOBENCH["quat"])[rows], col(NANOBENCH["gyro"])[rows],
+                             col(NANOBENCH["vbat"])[rows, 0]))
+        return ReplayFlight(path=path, t=t[rows], pos=pos[rows], vel=velocity[rows], quat=quat,
+                            gyro=gyro, motors=motors[rows], vbat=vbat, setpoint=setpoint[rows],
+                            setpoint_yaw=yaw[rows], estimate=estimate[rows],
+                            estimate_vel=estimate_vel[rows], commands=commands[rows],
+                            controller=flown, logged_controller=shown, dropout_s=dropout,
+                            history=history, excluded=excluded)
+
+    everything = slice(0, len(t))
     if not np.any(on & (pos[:, 2] > pos[0, 2] + AIRBORNE_M)):
-        raise DcjaxError(f"flight log {path!r}: the vehicle never leaves the ground (Vicon z "
-                         f"never {AIRBORNE_M:g} m above its first row with the motors on)")
+        return result(everything, f"the vehicle never leaves the ground (Vicon z never "
+                                  f"{AIRBORNE_M:g} m above its first row with the motors on"
+                      + (f" before the onboard dropout at {dropout:.2f} s" if dropout else "")
+                      + ")")
     if start is not None or stop is not None:
         a, b = _rows_between(t, start, stop)
-        if b - a < 2:
-            raise DcjaxError(f"flight log {path!r}: start = {start}, stop = {stop} keep under two "
-                             f"rows; the log spans {t[-1]:.3f} s")
     else:
         segment = moving_segment(t, setpoint, on)
         if segment is None:
-            raise DcjaxError(f"flight log {path!r}: no segment where the setpoint moves at cruise "
-                             f"altitude (over {MOVING_MPS:g} m/s for {MIN_SEGMENT_S:g} s); give "
-                             f"start and stop")
+            return result(everything, f"no segment where the setpoint moves in flight (over "
+                                      f"{MOVING_MPS:g} m/s for {MIN_SEGMENT_S:g} s"
+                          + (f" before the onboard dropout at {dropout:.2f} s" if dropout
+                             else "") + "); give start and stop")
         a, b = segment
+    b = min(b, int(np.sum(usable)))      # the rows before a dropout are a prefix
+    if b - a < 2:
+        return result(slice(a, max(b, a + 1)) if a < len(t) else everything,
+                      f"the onboard streams drop out at {dropout:.2f} s, before the segment")
     rows = slice(a, b)
+    if flown != shown:
+        return result(rows, f"the log shows {CONTROLLER_WORDS[shown]}, not {flown}")
     gap = np.linalg.norm(estimate[rows] - pos[rows], axis=1)
-    excluded = None
-    unlogged = np.mean((commands[rows, 2] == 0) & on[rows])
-    if not np.all(np.isfinite(gap)) or np.max(gap) > ESTIMATE_LIMIT_M:
-        worst = int(np.nanargmax(gap)) if np.any(np.isfinite(gap)) else 0
-        excluded = (f"the onboard estimate and Vicon disagree by {np.nanmax(gap):.2f} m at "
-                    f"t = {t[a + worst]:.2f} s (over {ESTIMATE_LIMIT_M:g} m): the firmware flew "
-                    f"on an estimate the replay cannot know")
-    elif unlogged > UNLOGGED_SHARE:
-        excluded = (f"the logged thrust command ({COMMANDS[2]}) is 0 on {unlogged:.0%} of the "
-                    f"segment's rows while all four motors run: the PID cascade, which resets "
-                    f"at a thrust command of 0, did not fly these rows or did not log them")
-    if excluded is not None:
-        quat, gyro, vbat = (col(NANOBENCH["quat"])[rows], col(NANOBENCH["gyro"])[rows],
-                            col(NANOBENCH["vbat"])[rows, 0])
-        history = None
-    else:
-        log = load_log(path, fmt, start=float(t[a]), stop=float(t[b - 1]))
-        quat, gyro, vbat = log.quat, log.gyro_b, log.vbat
-        if log.t.shape[0] != b - a:
-            raise DcjaxError(f"flight log {path!r}: the segment's rows could not be checked")
-        resets = np.flatnonzero(commands[:a, 2] == 0)
-        past = slice(int(resets[-1]) + 1 if len(resets) else 0, a)
-        history = LoopHistory(t=t[past], setpoint=setpoint[past], estimate=estimate[past],
-                              estimate_vel=estimate_vel[past],
-                              estimate_yaw=_column(path, header, body, ESTIMATE_YAW)[past],
-                              commands=commands[past])
-    return ReplayFlight(path=path, t=t[rows], pos=pos[rows], vel=velocity[rows], quat=quat,
-                        gyro=gyro, motors=motors[rows], vbat=vbat, setpoint=setpoint[rows],
-                        setpoint_yaw=yaw[rows], estimate=estimate[rows],
-                        estimate_vel=estimate_vel[rows],
-                        commands=commands[rows], history=history, excluded=excluded)
+    if not np.all(np.isfinite(gap)):
+        bad = np.flatnonzero(~np.isfinite(gap))
+        return result(rows, f"the Vicon pose or the onboard estimate is not a number at "
+                            f"t = {t[a + bad[0]]:.2f} s ({len(bad)} row(s) of the segment)")
+    if np.max(gap) > ESTIMATE_LIMIT_M:
+        worst = int(np.argmax(gap))
+        return result(rows, f"the onboard estimate and Vicon disagree by {gap[worst]:.2f} m at "
+                            f"t = {t[a + worst]:.2f} s (over {ESTIMATE_LIMIT_M:g} m): the "
+                            f"firmware flew on an estimate the replay cannot know")
+    log = load_log(path, fmt, start=float(t[a]), stop=float(t[b - 1]))
+    if log.t.shape[0] != b - a:
+        raise DcjaxError(f"flight log {path!r}: the segment's rows could not be checked")
+    # the last reset before the segment: a PID thrust command of 0, or all motors off
+    reset = (commands[:a, 2] == 0) if flown == "crazyflie_pid" else np.all(motors[:a] <= 0, 1)
+    resets = np.flatnonzero(reset)
+    past = slice(int(resets[-1]) + 1 if len(resets) else 0, a)
+    history = LoopHistory(t=t[past], setpoint=setpoint[past], estimate=estimate[past],
+                          estimate_vel=estimate_vel[past],
+                          estimate_yaw=_column(path, header, body, ESTIMATE_YAW)[past],
+                          commands=commands[past])
+    return result(rows, None, history, log)

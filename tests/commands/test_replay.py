@@ -134,7 +134,7 @@ def test_a_replay_from_mid_flight_starts_with_the_position_loops_memory(climbed,
     assert record["replay_error_m"] < 0.01, record      # the other integrators start at hover
 
     forgetful = [dict(m, position_integral=[0.0, 0.0, 0.0])
-                 for m in replay_module.start_memories(spec, [
+                 for m in replay_module.start_memories(spec, "crazyflie_pid", [
                      replay_module.load_replay_flight(str(log), "nanobench", 3.5, 8.49)])]
     monkeypatch.setattr(replay_module, "start_memories", lambda *_: forgetful)
     (without,) = replay(spec, None, progress=False)["flights"]
@@ -197,7 +197,7 @@ def _still(rows):
 @pytest.mark.parametrize("change, message", [
     (_drop_setpoints, "lacks column.*sp_ctrltarget_x.*replay needs the setpoints"),
     (_grounded, "never leaves the ground"),
-    (_still, "no segment where the setpoint moves at cruise altitude"),
+    (_still, "no segment where the setpoint moves in flight"),
 ])
 def test_bad_logs_get_one_error_line(flown, tmp_path, capsys, change, message):
     folder, log, plant, _ = flown
@@ -210,24 +210,41 @@ def test_bad_logs_get_one_error_line(flown, tmp_path, capsys, change, message):
     assert re.search(message, err[0]), err[0]
 
 
-def test_a_flight_whose_thrust_command_is_not_logged_is_excluded_saying_why(flown, tmp_path):
-    """The log contradicts itself (motors running on a thrust command of 0, at which the PID
-    cascade resets): the flight is listed, excluded, with the reason; nothing is re-flown."""
+def _frozen(rows):
+    """The controller log group at its pre-take-off values throughout, as under Mellinger."""
+    for r in rows:
+        r["pid_controller_roll"] = r["pid_controller_pitch"] = "0.0"
+        r["pid_controller_cmd_thrust"] = "0.0"
+    return rows
+
+
+def test_a_log_the_controller_contradicts_is_excluded_in_a_batch_and_refused_alone(
+        flown, tmp_path, capsys):
+    """The controller is read from the log: a PID log updates its controller group in flight, a
+    frozen group shows another controller. Replayed with the controller the log contradicts, a
+    flight is excluded naming what the log shows (the others are re-flown, with one warning
+    line); alone, the replay fails with one error line."""
     folder, log, plant, _ = flown
-    bad = tmp_path / "unlogged.csv"
-
-    def unlogged(rows):
-        for r in rows:
-            r["pid_controller_cmd_thrust"] = "0.0"
-        return rows
-
-    _rewrite(log, bad, unlogged)
-    spec = parse_replay({"vehicle": str(plant), "logs": {"flights": [str(bad), str(log)]}})
-    excluded, flown_record = replay(spec, None, progress=False)["flights"]
-    assert re.search(r"thrust command .* is 0 on 100% of the segment's rows while all four "
-                     r"motors run", excluded["excluded"]), excluded
+    frozen = tmp_path / "frozen.csv"
+    _rewrite(log, frozen, _frozen)
+    raw = {"vehicle": str(plant), "logs": {"flights": [str(frozen), str(log)]}}
+    with pytest.warns(UserWarning, match="frozen: excluded: the log shows a controller other "
+                                         "than the PID"):
+        excluded, flown_record = replay(parse_replay(raw), None, progress=False)["flights"]
+    assert excluded["logged_controller"] == "crazyflie_mellinger", excluded
     assert excluded["replay_error_m"] is None and excluded["start_memory"] is None
     assert flown_record["excluded"] is None and flown_record["replay_error_m"] < 1e-3
+    assert flown_record["logged_controller"] == "crazyflie_pid"
+    as_mellinger = parse_replay({**raw, "controller": "crazyflie_mellinger",
+                                 "logs": {"flights": [str(log)]}})
+    cfg = tmp_path / "mellinger.toml"
+    cfg.write_text(f'vehicle = "{plant}"\ncontroller = "crazyflie_mellinger"\n'
+                   f'[logs]\nflights = ["{log}"]\n')
+    assert as_mellinger.flight_controllers == ("crazyflie_mellinger",)
+    assert main(["replay", str(cfg), "--no-progress", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("dcjax: error: "), err
+    assert "the log shows the PID cascade" in err[0] and "not crazyflie_mellinger" in err[0]
 
 
 def test_an_unknown_gain_names_the_closest(flown, tmp_path, capsys):
@@ -243,13 +260,23 @@ def test_gains_tables_and_files_set_the_firmware_parameters(flown, tmp_path):
     raw = {"vehicle": str(plant), "logs": {"flights": [str(log)]},
            "gains": {"posCtlPid": {"xKp": 2.5}, "pid_rate.yaw_ki": 20.0}}
     spec = parse_replay(raw)
-    assert np.asarray(spec.gains.pos_kp).tolist() == [2.5, 2.0, 2.0]
-    assert float(spec.gains.rate_ki[2]) == 20.0
+    pid = spec.gains["crazyflie_pid"]
+    assert np.asarray(pid.pos_kp).tolist() == [2.5, 2.0, 2.0]
+    assert float(pid.rate_ki[2]) == 20.0
     spec = parse_replay({**raw, "gains": "configs/crazyflie_pid_gains.toml"})
     default = crazyflie_pid(F64)
     for name in ("pos_kp", "vel_ki", "att_kd", "rate_ilimit", "thrust_base"):
-        np.testing.assert_allclose(np.asarray(getattr(spec.gains, name)),
+        np.testing.assert_allclose(np.asarray(getattr(spec.gains["crazyflie_pid"], name)),
                                    np.asarray(getattr(default, name)))
+    # one table names either controller's parameters; each takes its own
+    spec = parse_replay({**raw, "gains": {"ctrlMel": {"kp_xy": 0.5}, "posCtlPid.xKp": 2.5,
+                                          "vbat": 3.8}})
+    assert float(spec.gains["crazyflie_mellinger"].kp_xy) == 0.5
+    assert float(spec.gains["crazyflie_pid"].pos_kp[0]) == 2.5
+    assert float(spec.gains["crazyflie_mellinger"].vbat) == 3.8
+    from dcjax.errors import DcjaxError
+    with pytest.raises(DcjaxError, match="did you mean 'ctrlMel.kp_xy'"):
+        parse_replay({**raw, "gains": {"ctrlMel.kp_xyz": 1.0}})
 
 
 def test_a_log_of_another_format_is_refused():

@@ -226,3 +226,18 @@ def test_a_vmapped_batch_equals_single_rollouts_and_gradients_match_finite_diffe
     fd = (float(at(2.0 + h)) - float(at(2.0 - h))) / (2.0 * h)
     assert grad == pytest.approx(fd, rel=1e-4)
     assert grad < 0                              # a stiffer position loop lags less
+
+
+def test_the_compensation_keeps_rising_above_full_scale():
+    """Up to 65535 counts (60 g) the motors.c quadratic; above, its tangent there: the voltage
+    asked keeps rising with the thrust asked (the quadratic alone would turn over at 70.5 g)."""
+    counts = jnp.linspace(0.0, 120000.0, 241, dtype=F64)
+    volts = np.asarray(fw.motor_voltage(counts))
+    grams = np.asarray(counts) / 65536.0 * 60.0
+    within = grams <= 60.0
+    np.testing.assert_allclose(volts[within], -0.0006239 * grams[within] ** 2
+                               + 0.088 * grams[within], rtol=1e-12)
+    assert np.all(np.diff(volts) > 0)
+    slope = 0.088 - 2 * 0.0006239 * 60.0
+    assert float(fw.motor_voltage(jnp.asarray(65536.0 * 1.5, F64))) == pytest.approx(
+        -0.0006239 * 3600 + 0.088 * 60 + slope * 30.0, rel=1e-12)
