@@ -21,7 +21,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcjax.commands.config import parse_grid_axis, parse_log_entries, parse_vehicle
+from dcjax.commands.config import (
+    parse_grid_axis,
+    parse_log_entries,
+    parse_vehicle,
+)
 from dcjax.commands.outputs import (
     Progress,
     atomic_write,
@@ -49,7 +53,8 @@ from dcjax.sim.firmware_trace import (
 from dcjax.sim.validation import validate_crazyflie_mellinger, validate_crazyflie_pid
 from dcjax.sysid.replaylog import ReplayFlight, load_replay_flight
 
-TOP_KEYS = {"name", "vehicle", "controller", "gains", "format", "estimate", "logs", "whatif"}
+TOP_KEYS = {"name", "vehicle", "plants", "controller", "gains", "format", "estimate", "logs",
+            "whatif"}
 # What the firmware's position loop flies on: the simulated state plus the logged onboard
 # estimate's error ("logged", as the vehicle flew on its estimate), or the state itself ("none").
 ESTIMATES = ("logged", "none")
@@ -57,6 +62,11 @@ ESTIMATES = ("logged", "none")
 WHATIF_AXES = {"position_delay": "s added to Δ_f", "mixer_delay": "s added to Δ_η",
                "delay_scale": "× Δ_f, Δ_η and 1/λ_η", "motor_time_constant": "s added to 1/λ_η"}
 GROWTH = 1.10                # "grows by 10 %"
+# A plant agrees with a re-flown flight when its prediction meets all four (docs/replay.md):
+AGREE_RATIO = (0.90, 1.10)   # predicted / measured tracking RMSE
+AGREE_LAG_S = 0.05           # |predicted − measured lag|
+AGREE_ERROR_SHARE = 0.25     # replay error (prediction − flight) over the measured RMSE
+AGREE_Z_OFFSET_M = 0.02      # |predicted − measured mean z − z_setpoint|
 # The firmware controllers a replay flies; "from_log": the one each log shows
 # (`replaylog.logged_controller`).
 CONTROLLERS = ("crazyflie_pid", "crazyflie_mellinger", "from_log")
@@ -71,6 +81,7 @@ class ReplaySpec:
     name: str
     vehicle_label: str
     vehicle: Vehicle
+    plants: tuple          # (label, Vehicle) of each candidate plant compared with `vehicle`
     gains: dict            # controller name → its gains (CrazyfliePid, CrazyflieMellinger)
     gains_source: str
     controller: str
@@ -153,10 +164,27 @@ def parse_replay(raw: dict, name: str = "replay", config_dir: str = ".") -> Repl
         for e in entries], config_dir)
     if not flights:
         raise DcjaxError("logs.flights is empty: give at least one flight log")
+    plants = parse_plants(raw.get("plants", []), label, config_dir)
     return ReplaySpec(name=raw.get("name", name), vehicle_label=label, vehicle=vehicle,
-                      gains=gains, gains_source=source, controller=controller, fmt=fmt,
+                      plants=plants, gains=gains, gains_source=source, controller=controller,
+                      fmt=fmt,
                       estimate=estimate, flights=flights, flight_controllers=tuple(per_flight),
                       whatif=parse_whatif(raw.get("whatif", {})), raw=raw)
+
+
+def parse_plants(value, label: str, config_dir: str) -> tuple:
+    """`plants`: candidate plants (vehicle files or presets) each re-flies every flight beside
+    `vehicle`, for their agreement and the spread of the margins: ((label, Vehicle), ...)."""
+    if not isinstance(value, list):
+        raise DcjaxError(f"plants must be a list of vehicle files or presets, got {show(value)}")
+    out = []
+    for k, entry in enumerate(value):
+        name, plant = parse_vehicle(f"plants[{k}]", entry, config_dir, dtype=jnp.float64)
+        if name == label or name in dict(out):
+            raise DcjaxError(f"plants[{k}]: {name!r} is listed twice (the vehicle is a plant "
+                             f"too)")
+        out.append((name, plant))
+    return tuple(out)
 
 
 def parse_controller(where: str, value) -> str:
@@ -404,6 +432,20 @@ def flight_record(spec: ReplaySpec, flight: ReplayFlight, ctrl, track, trace,
     return record
 
 
+def agreement(record: dict, diverged: bool) -> dict:
+    """Whether a plant's prediction of a flight meets each agreement check (AGREE_*), and all."""
+    if diverged:
+        return {"ratio": False, "lag": False, "replay_error": False, "z_offset": False,
+                "agrees": False}
+    checks = {
+        "ratio": AGREE_RATIO[0] <= record["ratio"] <= AGREE_RATIO[1],
+        "lag": abs(record["predicted_lag_s"] - record["measured_lag_s"]) <= AGREE_LAG_S + 1e-9,
+        "replay_error": record["replay_error_m"] <= AGREE_ERROR_SHARE * record["measured_rmse_m"],
+        "z_offset": abs(record["predicted_z_offset_m"] - record["measured_z_offset_m"])
+        <= AGREE_Z_OFFSET_M}
+    return {**checks, "agrees": all(checks.values())}
+
+
 def log_name(flight: ReplayFlight) -> str:
     return os.path.splitext(os.path.basename(flight.path))[0]
 
@@ -418,6 +460,69 @@ def excluded_record(flight: ReplayFlight) -> dict:
             "measured_z_offset_m": None, "predicted_z_offset_m": None,
             "pwm_nrmse": None, "attitude_cmd_rmse_deg": None, "thrust_cmd_nrmse": None,
             "diverged_at_s": None, "start_memory": None, "excluded": flight.excluded}
+
+
+def plant_records(by_plant: dict) -> dict:
+    """One flight under each plant: its metrics, agreement and what-if margins."""
+    out = {}
+    for label, r in by_plant.items():
+        diverged = r["diverged_at_s"] is not None
+        out[label] = {k: r[k] for k in ("ratio", "replay_error_m", "measured_lag_s",
+                                        "predicted_lag_s", "predicted_rmse_m",
+                                        "predicted_z_offset_m", "diverged_at_s")}
+        out[label]["agreement"] = agreement(r, diverged)
+        if "whatif" in r:
+            out[label]["margins"] = {axis: {k: a[k] for k in ("grows_10pct_at", "diverges_at")}
+                                     for axis, a in r["whatif"]["axes"].items()}
+    return out
+
+
+def plants_summary(records: list[dict], labels: list[str]) -> dict:
+    """Per plant and controller: how many re-flown flights it agrees with, check by check, and
+    whether it agrees with every flight of both controllers (`agrees_with_all`). `rank` orders
+    the plants by one criterion (docs/replay.md): the most flights agreed with on all four
+    checks, then the lower median replay error over the measured RMSE."""
+    flown = [r for r in records if r["excluded"] is None]
+    out = {}
+    for label in labels:
+        by_controller = {}
+        for r in flown:
+            a = r["plants"][label]["agreement"]
+            c = by_controller.setdefault(r["controller"], {"flights": 0, **{k: 0 for k in a}})
+            c["flights"] += 1
+            for k, ok in a.items():
+                c[k] += int(ok)
+        shares = [r["plants"][label]["replay_error_m"] / r["measured_rmse_m"] for r in flown
+                  if r["plants"][label]["diverged_at_s"] is None]
+        agreed = sum(c["agrees"] for c in by_controller.values())
+        out[label] = {"controllers": by_controller, "agrees_with": agreed,
+                      "agrees_with_all": agreed == len(flown),
+                      "median_replay_error_share": float(np.median(shares)) if shares else None}
+    order = sorted(labels, key=lambda k: (-out[k]["agrees_with"],
+                                          out[k]["median_replay_error_share"] or np.inf))
+    for rank, label in enumerate(order, 1):
+        out[label]["rank"] = rank
+    return out
+
+
+def margin_spread(record: dict) -> dict | None:
+    """Per what-if axis, the min and max over the plants that agree with this flight (all four
+    checks, `agreement`) of where its RMSE grows by 10 % and where it diverges; `off_grid`
+    counts the plants whose value lies beyond the grid (then `max` is None). None when no plant
+    agrees with the flight: its margin is backed by none."""
+    agreeing = [k for k, p in record["plants"].items() if p["agreement"]["agrees"]]
+    if not agreeing:
+        return None
+    out = {"plants": agreeing}
+    for axis in record["whatif"]["axes"]:
+        for key in ("grows_10pct_at", "diverges_at"):
+            values = [record["plants"][k]["margins"][axis][key] for k in agreeing]
+            known = [v for v in values if v is not None]
+            out.setdefault(axis, {})[key] = {
+                "min": min(known) if known else None,
+                "max": max(known) if len(known) == len(values) else None,
+                "off_grid": len(values) - len(known)}
+    return out
 
 
 # ---- outputs ------------------------------------------------------------------------------------
@@ -465,6 +570,44 @@ def whatif_table(records: list[dict], axes: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def plants_table(summary: dict) -> str:
+    lines = ["| rank | plant | controller | flights | ratio | lag | replay error | z offset | "
+             "all four | median replay error / measured |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for label, p in sorted(summary.items(), key=lambda kv: kv[1]["rank"]):
+        share = p["median_replay_error_share"]
+        for controller, c in p["controllers"].items():
+            lines.append(f"| {p['rank']} | {label} | {controller} | {c['flights']} | {c['ratio']} | "
+                         f"{c['lag']} | {c['replay_error']} | {c['z_offset']} | {c['agrees']} | "
+                         + ("—" if share is None else f"{share:.3f}") + " |")
+    return "\n".join(lines) + "\n"
+
+
+def spread_table(records: list[dict]) -> str:
+    """Per flight and what-if axis, the margins' min–max over the plants that agree with the
+    flight ('>' the grid's last value where a plant's is beyond it)."""
+    lines = ["| flight | plants that agree | axis | RMSE grows 10 % at | diverges at |",
+             "|---|---|---|---|---|"]
+
+    def span(d, last):
+        low = f">{last:g}" if d["min"] is None else f"{d['min']:g}"
+        high = f">{last:g}" if d["max"] is None else f"{d['max']:g}"
+        return low if low == high else f"{low} – {high}"
+
+    for r in records:
+        if r.get("excluded") or "margin_spread" not in r:
+            continue
+        m = r["margin_spread"]
+        if m is None:
+            lines.append(f"| {r['log']} | none | — | — | — |")
+            continue
+        for axis, a in r["whatif"]["axes"].items():
+            last = a["values"][-1]
+            lines.append(f"| {r['log']} | {len(m['plants'])} | {axis} | "
+                         f"{span(m[axis]['grows_10pct_at'], last)} | "
+                         f"{span(m[axis]['diverges_at'], last)} |")
+    return "\n".join(lines) + "\n"
+
+
 def plot_flight(record: dict, out_file: str):
     """Top view, height and position errors of one replayed flight against its log."""
     from dcjax.commands.outputs import pyplot
@@ -506,7 +649,8 @@ def plot_flight(record: dict, out_file: str):
 
 def replay_size(spec: ReplaySpec, flights: list[ReplayFlight]) -> Size:
     """The replay's rollouts (a traced one per flight, and a forward one per flight and what-if
-    point) and their memory, counted before anything is flown."""
+    point) and their memory, counted before anything is flown (each candidate plant re-flies
+    the same batches after the last: the peak memory is one plant's)."""
     seconds = max(f.t[-1] - f.t[0] for f in flights)
     steps = int(round(seconds / SimConfig().dt)) + 1
     n = len(flights)
@@ -540,18 +684,27 @@ def replay(spec: ReplaySpec, out_dir: str | None, progress: bool = True,
         f"with " + " and ".join(f"{name} ({len(g)})" for name, g in groups.items())
         + f" ({spec.gains_source}), flying on "
         + ("the logged estimate" if spec.estimate == "logged" else "the simulated state"))
-    records = {}
+    records, per_plant = {}, {}
+    plants = ((spec.vehicle_label, spec.vehicle),) + spec.plants
     for controller, group in groups.items():
-        config, ctrls, tracks, memories, metrics, trace = fly(spec, controller, group)
-        for i, f in enumerate(group):
-            one = jax.tree.map(lambda x, i=i: x[i], trace)
-            records[f.path] = flight_record(spec, f, ctrls[i], tracks[i], one, config)
-            records[f.path]["start_memory"] = memories[i]
-            at = float(metrics.diverged_at[i])
-            records[f.path]["diverged_at_s"] = at if bool(metrics.diverged[i]) else None
-        if spec.whatif:
-            for f, w in zip(group, run_whatif(spec, group, tracks, ctrls)):
-                records[f.path]["whatif"] = w
+        for label, plant in plants:
+            on = dataclasses.replace(spec, vehicle=plant)
+            config, ctrls, tracks, memories, metrics, trace = fly(on, controller, group)
+            whatif = run_whatif(on, group, tracks, ctrls) if spec.whatif else [None] * len(group)
+            for i, f in enumerate(group):
+                one = jax.tree.map(lambda x, i=i: x[i], trace)
+                record = flight_record(on, f, ctrls[i], tracks[i], one, config)
+                at = float(metrics.diverged_at[i])
+                record["diverged_at_s"] = at if bool(metrics.diverged[i]) else None
+                record["start_memory"] = memories[i]
+                if whatif[i] is not None:
+                    record["whatif"] = whatif[i]
+                per_plant.setdefault(f.path, {})[label] = record
+            del trace
+        for f in group:
+            records[f.path] = per_plant[f.path][spec.vehicle_label]
+            if spec.plants:
+                records[f.path]["plants"] = plant_records(per_plant[f.path])
     ordered = [records[f.path] if f.excluded is None else excluded_record(f) for f in flights]
     seconds = time.perf_counter() - started
     for r in ordered:
@@ -570,12 +723,22 @@ def replay(spec: ReplaySpec, out_dir: str | None, progress: bool = True,
               "vehicle": spec.vehicle_label, "controller": spec.controller,
               "gains": spec.gains_source, "estimate": spec.estimate, "seconds": seconds,
               "flights": [{k: v for k, v in r.items() if k != "_plot"} for r in ordered]}
+    if spec.plants:
+        result["plants"] = plants_summary(ordered, [label for label, _ in plants])
+        for r in result["flights"]:
+            if r["excluded"] is None and spec.whatif:
+                r["margin_spread"] = margin_spread(r)
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
         write_json(os.path.join(out_dir, "replay.json"), result)
         text = (f"# replay {spec.name}: {spec.vehicle_label}\n\n" + replay_table(ordered))
         if spec.whatif:
             text += "\n## What if\n\n" + whatif_table(ordered, spec.whatif)
+        if spec.plants:
+            text += "\n## Plants\n\n" + plants_table(result["plants"])
+            if spec.whatif:
+                text += ("\n## Margins over the plants that agree with each flight\n\n"
+                         + spread_table(result["flights"]))
         atomic_write(os.path.join(out_dir, "replay.md"), text)
         for r in ordered:
             if not r["excluded"]:

@@ -58,6 +58,7 @@ class LogInfo:
     duration_s: float
     channels: tuple
     identify: tuple      # sentences
+    flight: tuple = ()   # sentences: which controller flew it, where its onboard streams drop out
 
 
 def _channel(name, unit, t) -> Channel:
@@ -169,6 +170,37 @@ def identify_use(fmt: str, channels) -> tuple:
     return tuple(out)
 
 
+def flight_notes(path: str) -> tuple:
+    """Sentences on a NanoBench flight: the firmware controller its log shows
+    (`replaylog.logged_controller`) and where its onboard streams drop out
+    (`flightlog.onboard_dropout`), from the columns it has."""
+    from dcjax.sysid.flightlog import NANOBENCH_ONBOARD, _column, _read_csv, onboard_dropout
+    from dcjax.sysid.replaylog import COMMANDS, CONTROLLER_WORDS, logged_controller
+
+    header, body = _read_csv(path)
+    if "t" not in header or len(body) < 3:
+        return ()
+    col = lambda names: np.stack([_column(path, header, body, c) for c in names], -1)  # noqa: E731
+    t = _column(path, header, body, "t")
+    t = t - t[0]
+    streams = {name: col(cols) for name, cols in {
+        "imu": NANOBENCH["gyro"] + NANOBENCH["acc"], "motors": NANOBENCH["motors"],
+        **NANOBENCH_ONBOARD}.items() if all(c in header for c in cols)}
+    dropout = onboard_dropout(t, streams)
+    out = []
+    if dropout is not None:
+        out.append(f"its onboard streams drop out at {dropout:.2f} s (from there on they lie on a "
+                   f"straight line in time: filled in, not logged); identify and replay use "
+                   f"the rows before it")
+    if all(c in header for c in COMMANDS + NANOBENCH["motors"]):
+        usable = t < dropout if dropout is not None else np.ones(t.shape, bool)
+        shown = logged_controller(col(COMMANDS), np.all(col(NANOBENCH["motors"]) > 0, 1)
+                                  & usable)
+        out.append(f"flown by {CONTROLLER_WORDS[shown]}: replay it with controller = "
+                   f"\"{shown}\" (or \"from_log\")")
+    return tuple(out)
+
+
 def log_info(path: str, fmt: str | None = None) -> LogInfo:
     """Describe a log (format guessed from the file when `fmt` is None)."""
     if not os.path.exists(path):
@@ -176,7 +208,8 @@ def log_info(path: str, fmt: str | None = None) -> LogInfo:
     fmt = check_choice("format", fmt, FORMATS) if fmt else guess_format(path)
     duration, channels = {"crazyflie_usd": _usd, "nanobench": _csv, "px4_ulog": _ulog}[fmt](path)
     return LogInfo(path=path, format=fmt, duration_s=duration, channels=tuple(channels),
-                   identify=identify_use(fmt, channels))
+                   identify=identify_use(fmt, channels),
+                   flight=flight_notes(path) if fmt == "nanobench" else ())
 
 
 def format_info(info: LogInfo) -> str:
@@ -189,5 +222,5 @@ def format_info(info: LogInfo) -> str:
     for c in info.channels:
         lines.append(f"  {c.name:<{width}}  {c.unit:<14} {c.samples:>8} {c.rate_hz:>10.4g} "
                      f"{c.gaps:>5} {c.longest_step_s * 1e3:>18.3g}")
-    lines += [f"  {s}" for s in info.identify]
+    lines += [f"  {s}" for s in info.identify + info.flight]
     return "\n".join(lines)

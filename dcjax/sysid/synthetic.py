@@ -170,13 +170,16 @@ def micro_sd_log(vehicle: Vehicle, *, thrust_scale: float, seed: int = 0,
 
 def write_replay_log(path: str, vehicle: Vehicle, ctrl, track, trace, config: SimConfig,
                      ground_s: float = 0.5, vbat: float = DEFAULT_VBAT_REF) -> None:
-    """A flight of `crazyflie_pid` (its `SetpointTrack` and trace) written as a NanoBench CSV at
-    the track's sample times, after `ground_s` of rows on the ground with the motors off: the
-    state, the setpoint, the motor PWM and the position loop's commands as the firmware would
-    log them, the onboard estimate the truth plus the track's `estimate_error` (what the loop
-    flew on). For round trips through `dcjax replay`."""
+    """A flight of a firmware controller (`crazyflie_pid` or `crazyflie_mellinger`; its
+    `SetpointTrack` and trace) written as a NanoBench CSV at the track's sample times, after
+    `ground_s` of rows on the ground with the motors off: the state, the setpoint, the motor PWM
+    and the PID position loop's commands as the firmware would log them (under the Mellinger
+    controller the PID's log group stays at 0, frozen, as the firmware leaves it), the onboard
+    estimate the truth plus the track's `estimate_error` (what the loop flew on). For round trips
+    through `dcjax replay`."""
     import csv
 
+    from dcjax.model.crazyflie_mellinger import CrazyflieMellinger
     from dcjax.model.crazyflie_pid import euler_degrees
     from dcjax.sim.firmware_trace import held, position_commands, simulated_pwm
     from dcjax.sysid.flightlog import NANOBENCH
@@ -205,8 +208,11 @@ def write_replay_log(path: str, vehicle: Vehicle, ctrl, track, trace, config: Si
     error = np.asarray(track.estimate_error)
     quat, omega = state_at(tr.quat, track.start_quat), state_at(tr.omega_b, track.start_omega)
     pwm = simulated_pwm(vehicle, ctrl, state_at(tr.command, tr.command[0]))
-    tick_t, commands = position_commands(vehicle, ctrl, track, trace, config)
-    cmd = held(tick_t, commands, times)
+    if isinstance(ctrl, CrazyflieMellinger):
+        cmd = np.zeros((n, 3))
+    else:
+        tick_t, commands = position_commands(vehicle, ctrl, track, trace, config)
+        cmd = held(tick_t, commands, times)
     g = int(round(ground_s * 100.0))
     rows = []
     for k in range(-g, n):

@@ -13,6 +13,7 @@ import pytest
 from dcjax.commands.cli import main
 from dcjax.commands.replay import best_lag, parse_replay, replay
 from dcjax.commands.vehicle_file import vehicle_toml
+from dcjax.model.crazyflie_mellinger import crazyflie_mellinger
 from dcjax.model.crazyflie_pid import crazyflie_pid
 from dcjax.model.trajectory import SetpointTrack
 from dcjax.model.vehicle import crazyflie
@@ -37,12 +38,13 @@ def _track(sp, start_pos, estimate_error=None) -> SetpointTrack:
                          estimate_error=jnp.asarray(error, F64))
 
 
-def _fly_and_log(track, folder, name):
-    """The track flown by crazyflie_pid on the preset at thrust to weight 2, written as a
-    NanoBench log after 0.5 s on the ground; (log, plant file, trace)."""
+def _fly_and_log(track, folder, name, controller=crazyflie_pid):
+    """The track flown by a firmware controller (default crazyflie_pid) on the preset at thrust
+    to weight 2, written as a NanoBench log after 0.5 s on the ground; (log, plant file,
+    trace)."""
     with jax.enable_x64(True):
         v = crazyflie(F64, thrust_to_weight=2.0)
-        ctrl = crazyflie_pid(F64)
+        ctrl = controller(F64)
         config = capacities_for_all([v], SimConfig(duration=track.times.shape[0] * 0.01,
                                                    dtype="float64", divergence_bound=5.0))
         _, trace = jax.jit(rollout_trace, static_argnames="config")(v, ctrl, track,
@@ -325,3 +327,81 @@ def test_a_replay_over_the_memory_limit_is_refused_before_flying(flown, tmp_path
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "makes 1 rollouts, an estimated" in err[0], err
     assert "--max-memory-gb" in err[0]
+
+
+@pytest.fixture(scope="module")
+def mellinger_flown(tmp_path_factory):
+    """A trefoil-like path (a 0.5 m circle, 7 s period, whose height swings ±0.15 m twice a
+    turn) flown by crazyflie_mellinger from rest, and its NanoBench log."""
+    sp = _circle(n=700, period=7.0)
+    phase = np.arange(700) * 0.01 * 2.0 * np.pi / 7.0
+    sp[:, 2] = 1.0 + 0.15 * np.sin(2.0 * phase)
+    folder = tmp_path_factory.mktemp("mellinger")
+    log, plant, trace = _fly_and_log(_track(sp, sp[0]), folder, "mellinger_trefoil",
+                                     crazyflie_mellinger)
+    return folder, log, plant, trace
+
+
+def test_a_replayed_synthetic_mellinger_flight_reproduces_itself(mellinger_flown):
+    """Read from the log (its controller group frozen), the flight is re-flown by
+    crazyflie_mellinger over its whole moving part, climbs and dips included: under 1 mm from
+    the flight, ratio 1.00 ± 0.01, the same z offset; the commands it did not log are null,
+    saying why."""
+    folder, log, plant, _ = mellinger_flown
+    spec = parse_replay({"vehicle": str(plant), "controller": "from_log",
+                         "logs": {"flights": [str(log)]}})
+    (record,) = replay(spec, None, progress=False)["flights"]
+    assert record["controller"] == record["logged_controller"] == "crazyflie_mellinger"
+    assert record["diverged_at_s"] is None
+    assert record["segment_s"][1] - record["segment_s"][0] > 6.5, record["segment_s"]
+    assert record["replay_error_m"] < 1e-3, record
+    assert abs(record["ratio"] - 1.0) < 0.01, record
+    assert record["predicted_z_offset_m"] == pytest.approx(record["measured_z_offset_m"],
+                                                           abs=1e-3)
+    assert record["attitude_cmd_rmse_deg"] is None and record["thrust_cmd_nrmse"] is None
+    assert "not in the log" in record["commands_not_logged"]
+    assert record["start_memory"]["commands_not_logged"]
+
+
+def test_log_info_names_the_controller_a_log_shows(flown, mellinger_flown):
+    from dcjax.sysid.loginfo import format_info, log_info
+
+    pid = format_info(log_info(str(flown[1])))
+    mellinger = format_info(log_info(str(mellinger_flown[1])))
+    assert "flown by the PID cascade" in pid and 'controller = "crazyflie_pid"' in pid
+    assert "a controller other than the PID" in mellinger
+    assert 'controller = "crazyflie_mellinger"' in mellinger
+
+
+def test_an_onboard_dropout_is_found_and_no_row_past_it_is_read(flown, tmp_path):
+    """The onboard columns of the synthetic PID flight from 4.5 s on replaced by their linear
+    extrapolation, as an aligner fills a dropout (motors past 65535, setpoints running away):
+    identify's reader keeps the rows before it, the replay's segment ends before it and says
+    where, and the replay still reproduces the flight."""
+    from dcjax.sysid.flightlog import load_log
+
+    folder, log, plant, _ = flown
+    onboard = [c for c in csv.DictReader(open(log)).fieldnames if c.startswith(
+        ("imu_", "motor_", "est_", "att_", "sp_", "pid_"))]
+    bad = tmp_path / "dropout.csv"
+
+    def extrapolated(rows):
+        t = np.array([float(r["t"]) for r in rows])
+        cut = int(np.searchsorted(t, 4.5))
+        for c in onboard:
+            x = np.array([float(r[c]) for r in rows])
+            slope = (x[cut - 1] - x[cut - 2]) / (t[cut - 1] - t[cut - 2])
+            slope += 3e4 if c.startswith("motor_") else 0.0       # the motors run past 65535
+            for k in range(cut, len(rows)):
+                rows[k][c] = repr(float(x[cut - 1] + slope * (t[k] - t[cut - 1])))
+        return rows
+
+    _rewrite(log, bad, extrapolated)
+    read = load_log(str(bad))
+    assert 4.45 <= read.dropout_s < 4.5              # the last logged row starts the line
+    assert read.t[-1] < read.dropout_s and np.all(read.motors <= 65535)
+    spec = parse_replay({"vehicle": str(plant), "logs": {"flights": [str(bad)]}})
+    (record,) = replay(spec, None, progress=False)["flights"]
+    assert record["dropout_s"] == pytest.approx(read.dropout_s)
+    assert record["segment_s"][1] < record["dropout_s"]
+    assert record["replay_error_m"] < 1e-3, record
