@@ -405,3 +405,26 @@ def test_an_onboard_dropout_is_found_and_no_row_past_it_is_read(flown, tmp_path)
     assert record["dropout_s"] == pytest.approx(read.dropout_s)
     assert record["segment_s"][1] < record["dropout_s"]
     assert record["replay_error_m"] < 1e-3, record
+
+
+def test_candidate_plants_are_checked_against_every_flight(flown, tmp_path):
+    """The true plant and one with 80 ms more dead time each re-fly the flight: the true one
+    agrees on all four checks and ranks first, the other does not; the margins' spread is over
+    the agreeing plant alone."""
+    folder, log, plant, _ = flown
+    slow = tmp_path / "slow_plant.toml"
+    slow.write_text(plant.read_text().replace("mixer_delay = 0.002", "mixer_delay = 0.082"))
+    assert "mixer_delay = 0.082" in slow.read_text()
+    spec = parse_replay({"vehicle": str(plant), "plants": [str(slow)],
+                         "logs": {"flights": [str(log)]}, "whatif": {"mixer_delay": [0.0, 0.1]}})
+    result = replay(spec, tmp_path / "out", progress=False)
+    (record,) = result["flights"]
+    assert record["plants"][str(plant)]["agreement"]["agrees"]
+    assert not record["plants"][str(slow)]["agreement"]["agrees"], record["plants"]
+    assert result["plants"][str(plant)]["rank"] == 1
+    assert result["plants"][str(plant)]["agrees_with_all"]
+    assert record["margin_spread"]["plants"] == [str(plant)]
+    grows = record["whatif"]["axes"]["mixer_delay"]["grows_10pct_at"]
+    spread = record["margin_spread"]["mixer_delay"]["grows_10pct_at"]
+    assert spread["min"] == grows and spread["off_grid"] == (grows is None)
+    assert "## Plants" in (tmp_path / "out" / "replay.md").read_text()
