@@ -24,6 +24,8 @@ nav:
   - Bad input, faults and long runs: errors.md
   - Tests: testing.md
   - Limitations: limitations.md
+  - Development notes:
+      - replay: notes/replay.md
 markdown_extensions:
   - tables
   - admonition

@@ -21,7 +21,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcjax.commands.outputs import Progress, atomic_write, provenance, pyplot
+from dcjax.commands.outputs import (
+    Progress,
+    atomic_write,
+    provenance,
+    pyplot,
+    save_figure,
+    writable_file,
+)
 from dcjax.errors import DcjaxError
 from dcjax.model.controllers import CONTROLLER_NAMES, controller
 from dcjax.model.trajectory import SPEC_PATHS, figure_eight, spec_path
@@ -284,7 +291,7 @@ def plot_rates(records, out_file):
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    fig.savefig(out_file, dpi=110)
+    save_figure(fig, out_file, dpi=110)
     plt.close(fig)
 
 
@@ -326,6 +333,7 @@ def run_bench(quick: bool = False, out_file: str = "results/bench.json", progres
                          f"model a flapping moment; {vehicle_label} has flapping_moment = "
                          f"{float(np.asarray(vehicle.flapping_moment)):g} N m per m/s: bench a "
                          f"copy with flapping_moment = 0")
+    writable_file(out_file, "bench output")
     config = SimConfig(duration=DURATION)
     t_start = time.perf_counter()
     records = []

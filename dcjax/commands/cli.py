@@ -9,6 +9,7 @@ commands are imported only when run, so `dcjax --help` answers at once.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import warnings
@@ -158,16 +159,44 @@ def _cmd_log(args) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors in the commands' one-line form: `dcjax: error: ...`, exit 2."""
+
+    def error(self, message):
+        sys.stderr.write(f"dcjax: error: {self.prog}: {message} (see {self.prog} --help)\n")
+        sys.exit(2)
+
+
+def _at_least_one(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="dcjax",
         description="JAX-vectorised multirotor simulator with actuation delays and first-order "
                     "delay compensation (O'Connell 2023, ch. 5).")
-    parser.add_argument("--devices", type=int, default=None,
+    parser.add_argument("--devices", type=_at_least_one, default=None,
                         help="CPU devices to create (default: one per core)")
     parser.add_argument("--no-cache", action="store_true",
                         help="disable JAX's persistent compilation cache")
-    parser.add_argument("--max-memory-gb", type=float, default=8.0, metavar="GB",
+    parser.add_argument("--max-memory-gb", type=_positive, default=8.0, metavar="GB",
                         help="refuse a request whose estimated memory exceeds this "
                              "(default 8; docs/errors.md)")
     parser.add_argument("--version", action="version", version=f"dcjax {__version__}")
@@ -189,7 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help="sweep config (TOML); see docs/sweep.md")
     p.add_argument("--out", default=None, help="output folder (default: results/<config name>)")
     p.add_argument("--resume", action="store_true", help="finish an interrupted sweep")
-    p.add_argument("--chunk-size", type=int, default=None, help="rollouts per compiled call")
+    p.add_argument("--chunk-size", type=_at_least_one, default=None,
+                   help="rollouts per compiled call (>= 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_sweep)
 
@@ -282,9 +312,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.devices is not None and args.devices < 1:
-        parser.error(f"--devices must be >= 1, got {args.devices}")
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:           # --help, --version, or the one-line argument error
+        return exc.code if isinstance(exc.code, int) else 2
     from dcjax.sim.runner import configure_jax
 
     configure_jax(args.devices, cache=not args.no_cache)
@@ -298,10 +329,18 @@ def main(argv=None) -> int:
     shown = warnings.showwarning
     warnings.showwarning = _show_warning
     try:
+        if getattr(args, "out", None) is not None:        # proved writable before any work
+            from dcjax.commands.outputs import writable_file, writable_folder
+
+            (writable_file if args.command == "bench" else writable_folder)(args.out)
         return args.func(args)
     except DcjaxError as exc:
         print(f"dcjax: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:             # `dcjax log info FILE | head -1`: end quietly
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
     except KeyboardInterrupt:
         print("dcjax: interrupted; finished chunks are saved (use --resume)", file=sys.stderr)
         return 130
@@ -310,9 +349,14 @@ def main(argv=None) -> int:
         warnings.showwarning = shown
 
 
+_SHOWN: set = set()
+
+
 def _show_warning(message, category, filename, lineno, file=None, line=None):
-    """A library warning on the command line: one `dcjax: warning:` line."""
-    print(f"dcjax: warning: {message}", file=sys.stderr)
+    """A library warning on the command line: one `dcjax: warning:` line, each text once."""
+    if str(message) not in _SHOWN:
+        _SHOWN.add(str(message))
+        print(f"dcjax: warning: {message}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
 
 import jax.numpy as jnp
 import numpy as np
@@ -31,7 +32,7 @@ from dcjax.commands.vehicle_file import load_vehicle, preset_names
 from dcjax.errors import DcjaxError, check_choice, check_keys, check_number, show
 from dcjax.model.controllers import CONTROLLER_NAMES
 from dcjax.model.trajectory import SPEC_PATHS, family_leaves
-from dcjax.model.vehicle import PRESETS, Vehicle
+from dcjax.model.vehicle import PRESETS, Vehicle, atypical_values
 from dcjax.sim.clock import SimConfig
 
 FAMILIES = tuple(SPEC_PATHS)
@@ -46,14 +47,19 @@ TRAJECTORY_KEYS = {"circle": ("radius", "period", "altitude"),
 def parse_vehicle(where: str, entry, config_dir: str = ".",
                   dtype=jnp.float32) -> tuple[str, Vehicle]:
     """(label, Vehicle) of a vehicles entry: a preset name or a vehicle file (relative paths
-    are taken from the config's folder). The label is the entry as written."""
+    are taken from the config's folder). The label is the entry as written. A vehicle file's
+    values far outside any multirotor's range are accepted with a warning each, as
+    `dcjax vehicle check` gives them."""
     if not isinstance(entry, str) or not entry:
         raise DcjaxError(f"{where} must be a preset name {list(preset_names())} or a vehicle "
                          f"file path, got {show(entry)}")
     if entry not in PRESETS:
         path = entry if os.path.isabs(entry) else os.path.join(config_dir, entry)
         if os.path.isfile(path):
-            return entry, load_vehicle(path, dtype=dtype)
+            vehicle = load_vehicle(path, dtype=dtype)
+            for warning in atypical_values(vehicle):      # as `dcjax vehicle check` warns
+                warnings.warn(f"{entry}: {warning}", stacklevel=2)
+            return entry, vehicle
         if entry.endswith(".toml"):
             raise DcjaxError(f"{where}: vehicle file {path!r} does not exist")
         check_choice(where, entry, preset_names())      # refuses, naming the closest preset
@@ -260,6 +266,15 @@ def parse_sim_config(raw: dict, **defaults) -> SimConfig:
             kw[key] = (check_number(key, value) if key in ("duration", "dt", "divergence_bound")
                        else value)
     return SimConfig(**kw)
+
+
+def parse_name(raw: dict, default: str) -> str:
+    """A config's `name` (the output folder's): a non-empty string of a folder name."""
+    name = raw.get("name", default)
+    if not isinstance(name, str) or not name.strip() or "/" in name or name in (".", ".."):
+        raise DcjaxError(f"name must be a non-empty string without '/' (it names the output "
+                         f"folder results/<name>/), got {show(name)}")
+    return name
 
 
 def parse_log_entries(where: str, value, config_dir: str) -> tuple:

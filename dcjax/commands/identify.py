@@ -17,8 +17,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcjax.commands.config import parse_grid_axis, parse_int, parse_log_entries, parse_vehicle
-from dcjax.commands.outputs import Progress, atomic_write, config_name, provenance, read_toml
+from dcjax.commands.config import (
+    parse_grid_axis,
+    parse_int,
+    parse_log_entries,
+    parse_name,
+    parse_vehicle,
+)
+from dcjax.commands.outputs import (
+    Progress,
+    atomic_write,
+    config_name,
+    provenance,
+    read_toml,
+    replaced_folder,
+    writable_folder,
+)
 from dcjax.commands.vehicle_file import vehicle_toml
 from dcjax.errors import DcjaxError, check_keys, check_number, show
 from dcjax.sysid import shooting
@@ -138,7 +152,7 @@ def parse_identify(raw: dict, name: str = "identify", config_dir: str = ".") -> 
     if np.any(grid_tau <= 0):
         raise DcjaxError("fit.grid.motor_time_constant must be > 0 s")
     return IdentifySpec(
-        name=raw.get("name", name), vehicle_label=label, vehicle=vehicle, fmt=fmt,
+        name=parse_name(raw, name), vehicle_label=label, vehicle=vehicle, fmt=fmt,
         columns=columns, acc_unit=raw.get("acc_unit"), motor_order=tuple(order), free=tuple(free),
         train=train, test=test, windows=windows, cmap=cmap, command_map=cmap_name,
         max_delay=max_delay, steps=parse_int("fit.steps", fit.get("steps", 300), minimum=0),
@@ -277,9 +291,13 @@ def bias_record(beta, inertia) -> dict:
 
 def write_outputs(spec: IdentifySpec, fit: Fit, result: dict, plant, out_dir: str) -> None:
     """identify.json, plant.toml (when the plant is a vehicle) and the three plots."""
+    with replaced_folder(out_dir) as stage:
+        _write_outputs(spec, fit, result, plant, stage)
+
+
+def _write_outputs(spec: IdentifySpec, fit: Fit, result: dict, plant, out_dir: str) -> None:
     from dcjax.commands.identify_plots import plot_fit, plot_per_log, plot_surface
 
-    os.makedirs(out_dir, exist_ok=True)
     atomic_write(os.path.join(out_dir, "identify.json"), json.dumps(result, indent=2) + "\n")
     if plant is not None:
         atomic_write(os.path.join(out_dir, "plant.toml"),
@@ -388,15 +406,15 @@ def evaluate(spec: IdentifySpec, plant_path: str, out_dir: str | None,
         print(f"evaluate {plant_path} on {spec.name}: train NRMSE {fmt_estimate(sets['train_nrmse'])}; "
               f"test NRMSE {fmt_estimate(sets['test_nrmse'])}")
     if out_dir:
-        os.makedirs(out_dir, exist_ok=True)
-        atomic_write(os.path.join(out_dir, "evaluate.json"), json.dumps(result, indent=2) + "\n")
+        atomic_write(os.path.join(writable_folder(out_dir), "evaluate.json"),
+                     json.dumps(result, indent=2) + "\n")
     return result
 
 
 def run_identify_file(path: str, out_dir: str | None = None, evaluate_plant: str | None = None,
                       progress: bool = True) -> dict:
     spec = load_identify(path)
-    out_dir = out_dir or os.path.join("results", spec.name)
+    out_dir = writable_folder(out_dir or os.path.join("results", spec.name))
     if evaluate_plant:
         return evaluate(spec, evaluate_plant, out_dir, progress)
     return identify(spec, out_dir, progress)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dcjax.commands.outputs import pyplot
+from dcjax.commands.outputs import pyplot, save_figure
 from dcjax.sysid.shooting import CHANNELS
 
 
@@ -36,7 +36,7 @@ def plot_fit(data, gyro, acc, label: str, set_name: str, out_file: str, dt: floa
     axes[0].set_title(f"{label} ({set_name} log): model vs log, re-initialised every window")
     axes[-1].set_xlabel("time from the first window (s)")
     fig.tight_layout()
-    fig.savefig(out_file, dpi=120)
+    save_figure(fig, out_file, dpi=120)
     plt.close(fig)
 
 
@@ -55,7 +55,7 @@ def plot_surface(spec, delays, taus, surface, joint: dict, out_file: str):
     ax.set_ylabel("mixer delay Δ_η (ms)")
     ax.set_title(f"{spec.name}: loss on the training logs (thrust scale at hover)")
     fig.tight_layout()
-    fig.savefig(out_file, dpi=120)
+    save_figure(fig, out_file, dpi=120)
     plt.close(fig)
 
 
@@ -83,5 +83,5 @@ def plot_per_log(result: dict, out_file: str):
     axes[0][0].legend(loc="best", fontsize=8)
     fig.suptitle("per-log estimates (blue: train, green: test; each log fitted alone)")
     fig.tight_layout()
-    fig.savefig(out_file, dpi=120)
+    save_figure(fig, out_file, dpi=120)
     plt.close(fig)

@@ -28,6 +28,7 @@ from dcjax.commands.config import (
     SIM_KEYS,
     parse_controllers,
     parse_int,
+    parse_name,
     parse_names,
     parse_paths,
     parse_range,
@@ -41,6 +42,9 @@ from dcjax.commands.outputs import (
     provenance,
     pyplot,
     read_toml,
+    replaced_folder,
+    save_figure,
+    writable_folder,
 )
 from dcjax.commands.sizing import DEFAULT_MAX_MEMORY_GB, Size, check_size, forward_size
 from dcjax.errors import DcjaxError, check_choice, check_keys, check_number
@@ -116,7 +120,7 @@ def parse_margin(raw: dict, name: str = "margin", config_dir: str = ".") -> Marg
     caps = {k: parse_int(k, raw[k], minimum=2) for k in ("position_delay_capacity",
                                                           "mixer_delay_capacity") if k in raw}
     config = parse_sim_config(raw, **caps)
-    spec = MarginSpec(name=str(raw.get("name", name)), vehicle_of=vehicle_of,
+    spec = MarginSpec(name=parse_name(raw, name), vehicle_of=vehicle_of,
                       controllers=controllers, paths=paths, kinds=kinds,
                       budget_m=budget_cm / 100.0, compensators=compensators, lattices=lattices,
                       coarse_points=coarse, config=config, fixed_capacity=bool(caps), raw=raw)
@@ -303,7 +307,7 @@ def search_vehicle(spec: MarginSpec, vehicle: Vehicle, on_done=None, devices=Non
 
 def run_margin(spec: MarginSpec, out_dir: str, progress: bool = True) -> dict:
     """Search every vehicle, write margin.json, margin.md and margin.png."""
-    os.makedirs(out_dir, exist_ok=True)
+    writable_folder(out_dir)
     t0 = time.perf_counter()
     records = []
     bar = Progress(progress).bar(f"margin {spec.name}")
@@ -315,9 +319,10 @@ def run_margin(spec: MarginSpec, out_dir: str, progress: bool = True) -> dict:
               "budget_cm": spec.budget_m * 100, "compensators": spec.compensators,
               "duration_s": spec.config.duration, "delay_read": spec.config.delay_read,
               "wall_s": time.perf_counter() - t0, "records": records}
-    atomic_write(os.path.join(out_dir, "margin.json"), json.dumps(result, indent=1))
-    atomic_write(os.path.join(out_dir, "margin.md"), margin_table(result))
-    plot_margins(result, os.path.join(out_dir, "margin.png"))
+    with replaced_folder(out_dir) as stage:
+        atomic_write(os.path.join(stage, "margin.json"), json.dumps(result, indent=1))
+        atomic_write(os.path.join(stage, "margin.md"), margin_table(result))
+        plot_margins(result, os.path.join(stage, "margin.png"))
     return result
 
 
@@ -385,7 +390,7 @@ def plot_margins(result: dict, out_file: str) -> None:
     axes[0][0].legend(fontsize=7)
     fig.suptitle(f"delay margins, RMSE ≤ {result['budget_cm']:g} cm")
     fig.tight_layout()
-    fig.savefig(out_file, dpi=110)
+    save_figure(fig, out_file, dpi=110)
     plt.close(fig)
 
 

@@ -9,10 +9,13 @@
 
 from __future__ import annotations
 
+import contextlib
+import glob
 import hashlib
 import json
 import os
 import platform
+import shutil
 import subprocess
 import tomllib
 
@@ -32,6 +35,73 @@ def read_toml(path: str, kind: str) -> dict:
         raise DcjaxError(f"{kind} config {path!r} is not valid TOML: {exc}") from exc
 
 
+def writable_folder(path: str, what: str = "output folder") -> str:
+    """Create (or find) an output folder and prove it writable by writing and removing a file in
+    it, before any work; a DcjaxError names the path and why not: it is a file, it lies below a
+    file, or it cannot be written."""
+    full = os.path.abspath(path)
+    if os.path.exists(full) and not os.path.isdir(full):
+        raise DcjaxError(f"{what} {path!r} is a file, not a folder")
+    above = full
+    while not os.path.exists(above):
+        above = os.path.dirname(above)
+    if not os.path.isdir(above):
+        raise DcjaxError(f"{what} {path!r} is below a file ({above!r})")
+    probe = os.path.join(full, f".dcjax-write-test-{os.getpid()}")
+    try:
+        os.makedirs(full, exist_ok=True)
+        with open(probe, "w") as f:
+            f.write("")
+        os.remove(probe)
+    except OSError as exc:
+        raise DcjaxError(f"{what} {path!r} cannot be written: {exc.strerror or exc}") from None
+    return path
+
+
+def writable_file(path: str, what: str = "output file") -> str:
+    """An output file's path checked before any work: not a folder, its folder writable."""
+    if os.path.isdir(path):
+        raise DcjaxError(f"{what} {path!r} is a folder, not a file")
+    writable_folder(os.path.dirname(path) or ".", f"the folder of {what} {path!r}")
+    return path
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def replaced_folder(out_dir: str):
+    """Write a run's outputs into a fresh folder beside `out_dir` and swap it in when the run
+    has written them all: an earlier run's folder is replaced whole, never mixed with this
+    run's files, and a run killed before the swap leaves the earlier folder as it was. Folders
+    that a killed earlier run left beside it are removed first."""
+    out_dir = os.path.normpath(out_dir)
+    for stale in glob.glob(f"{glob.escape(out_dir)}.tmp-*") + glob.glob(
+            f"{glob.escape(out_dir)}.old-*"):
+        suffix = stale.rsplit("-", 1)[-1]
+        if not (suffix.isdigit() and _alive(int(suffix)) and int(suffix) != os.getpid()):
+            shutil.rmtree(stale, ignore_errors=True)
+    stage = f"{out_dir}.tmp-{os.getpid()}"
+    os.makedirs(stage)
+    try:
+        yield stage
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+    old = f"{out_dir}.old-{os.getpid()}"
+    if os.path.exists(out_dir):
+        os.rename(out_dir, old)
+    os.rename(stage, out_dir)
+    shutil.rmtree(old, ignore_errors=True)
+
+
 def config_name(path: str) -> str:
     """The default name of a config: its file name without the extension."""
     return os.path.splitext(os.path.basename(path))[0]
@@ -44,6 +114,13 @@ def atomic_write(path: str, text: str) -> None:
         f.write(text)
         f.flush()
         os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def save_figure(fig, path: str, dpi: int = 110) -> None:
+    """A matplotlib figure saved atomically (complete or absent), as `atomic_write`."""
+    tmp = f"{path}.tmp.{os.getpid()}{os.path.splitext(path)[1]}"
+    fig.savefig(tmp, dpi=dpi)
     os.replace(tmp, path)
 
 

@@ -24,6 +24,7 @@ import numpy as np
 from dcjax.commands.config import (
     parse_grid_axis,
     parse_log_entries,
+    parse_name,
     parse_vehicle,
 )
 from dcjax.commands.outputs import (
@@ -32,6 +33,8 @@ from dcjax.commands.outputs import (
     config_name,
     provenance,
     read_toml,
+    replaced_folder,
+    writable_folder,
     write_json,
 )
 from dcjax.commands.sizing import DEFAULT_MAX_MEMORY_GB, Size, check_size, forward_size
@@ -165,7 +168,7 @@ def parse_replay(raw: dict, name: str = "replay", config_dir: str = ".") -> Repl
     if not flights:
         raise DcjaxError("logs.flights is empty: give at least one flight log")
     plants = parse_plants(raw.get("plants", []), label, config_dir)
-    return ReplaySpec(name=raw.get("name", name), vehicle_label=label, vehicle=vehicle,
+    return ReplaySpec(name=parse_name(raw, name), vehicle_label=label, vehicle=vehicle,
                       plants=plants, gains=gains, gains_source=source, controller=controller,
                       fmt=fmt,
                       estimate=estimate, flights=flights, flight_controllers=tuple(per_flight),
@@ -610,7 +613,7 @@ def spread_table(records: list[dict]) -> str:
 
 def plot_flight(record: dict, out_file: str):
     """Top view, height and position errors of one replayed flight against its log."""
-    from dcjax.commands.outputs import pyplot
+    from dcjax.commands.outputs import pyplot, save_figure
 
     plt = pyplot()
     p = record["_plot"]
@@ -643,7 +646,7 @@ def plot_flight(record: dict, out_file: str):
     err.grid(alpha=0.3)
     err.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
-    fig.savefig(out_file, dpi=110)
+    save_figure(fig, out_file, dpi=110)
     plt.close(fig)
 
 
@@ -729,25 +732,31 @@ def replay(spec: ReplaySpec, out_dir: str | None, progress: bool = True,
             if r["excluded"] is None and spec.whatif:
                 r["margin_spread"] = margin_spread(r)
     if out_dir:
-        os.makedirs(out_dir, exist_ok=True)
-        write_json(os.path.join(out_dir, "replay.json"), result)
-        text = (f"# replay {spec.name}: {spec.vehicle_label}\n\n" + replay_table(ordered))
-        if spec.whatif:
-            text += "\n## What if\n\n" + whatif_table(ordered, spec.whatif)
-        if spec.plants:
-            text += "\n## Plants\n\n" + plants_table(result["plants"])
-            if spec.whatif:
-                text += ("\n## Margins over the plants that agree with each flight\n\n"
-                         + spread_table(result["flights"]))
-        atomic_write(os.path.join(out_dir, "replay.md"), text)
-        for r in ordered:
-            if not r["excluded"]:
-                plot_flight(r, os.path.join(out_dir, f"{r['log']}.png"))
+        with replaced_folder(out_dir) as stage:
+            write_outputs(spec, result, ordered, stage)
         say(f"  wrote {out_dir}/replay.json, replay.md and {len(flown)} plots ({seconds:.1f} s)")
     return result
+
+
+def write_outputs(spec: ReplaySpec, result: dict, ordered: list[dict], out_dir: str) -> None:
+    """replay.json, replay.md and a plot per re-flown flight."""
+    write_json(os.path.join(out_dir, "replay.json"), result)
+    text = f"# replay {spec.name}: {spec.vehicle_label}\n\n" + replay_table(ordered)
+    if spec.whatif:
+        text += "\n## What if\n\n" + whatif_table(ordered, spec.whatif)
+    if spec.plants:
+        text += "\n## Plants\n\n" + plants_table(result["plants"])
+        if spec.whatif:
+            text += ("\n## Margins over the plants that agree with each flight\n\n"
+                     + spread_table(result["flights"]))
+    atomic_write(os.path.join(out_dir, "replay.md"), text)
+    for r in ordered:
+        if not r["excluded"]:
+            plot_flight(r, os.path.join(out_dir, f"{r['log']}.png"))
 
 
 def run_replay_file(path: str, out_dir: str | None = None, progress: bool = True,
                     max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> dict:
     spec = load_replay(path)
-    return replay(spec, out_dir or os.path.join("results", spec.name), progress, max_memory_gb)
+    out_dir = writable_folder(out_dir or os.path.join("results", spec.name))
+    return replay(spec, out_dir, progress, max_memory_gb)

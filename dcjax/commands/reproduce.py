@@ -12,7 +12,15 @@ import time
 import jax
 import numpy as np
 
-from dcjax.commands.outputs import Progress, atomic_write, provenance, pyplot
+from dcjax.commands.outputs import (
+    Progress,
+    atomic_write,
+    provenance,
+    pyplot,
+    replaced_folder,
+    save_figure,
+    writable_folder,
+)
 from dcjax.commands.sizing import DEFAULT_MAX_MEMORY_GB, Size, check_size, forward_size
 from dcjax.model.controllers import CONTROLLER_LABELS, CONTROLLER_NAMES, controller
 from dcjax.model.trajectory import SPEC_PATHS, spec_path
@@ -322,7 +330,7 @@ def plot_paths(traces, path_name, out_file):
         ax_path.legend(fontsize=8)
     axes[0][1].legend(fontsize=8, ncol=5, loc="upper center")
     fig.tight_layout()
-    fig.savefig(out_file, dpi=110)
+    save_figure(fig, out_file, dpi=110)
     plt.close(fig)
 
 
@@ -347,7 +355,7 @@ def reproduce(out_dir="results/reproduce", config: SimConfig = SimConfig(),
     check_size("the reproduction", reproduce_size(config, len(vehicles), len(delay_scales)),
                max_memory_gb)
     say = Progress(progress).say
-    os.makedirs(out_dir, exist_ok=True)
+    writable_folder(out_dir)
     t0 = time.perf_counter()
     say(f"nominal experiment (5 controllers × {len(vehicles)} vehicles × 2 paths):")
     records, traces = run_nominal(config, progress, vehicles)
@@ -358,11 +366,13 @@ def reproduce(out_dir="results/reproduce", config: SimConfig = SimConfig(),
     claims = evaluate_claims(records, scaled) if presets else []
     run = {"provenance": provenance({"vehicles": list(vehicles), "delay_scales": list(delay_scales),
                                      "sim_config": dataclasses.asdict(config)}, "reproduce")}
-    for name, data in (("results.json", records), ("delay_scale.json", scaled),
-                       ("claims.json", claims)):
-        atomic_write(os.path.join(out_dir, name), json.dumps({**run, "records": data}, indent=1))
-    table = write_table(records, claims, os.path.join(out_dir, "table.md"), scaled)
-    for p, name in (("circle", "fig_circle.png"), ("figure8", "fig_figure8.png")):
-        plot_paths(traces, p, os.path.join(out_dir, name))
+    with replaced_folder(out_dir) as stage:
+        for name, data in (("results.json", records), ("delay_scale.json", scaled),
+                           ("claims.json", claims)):
+            atomic_write(os.path.join(stage, name), json.dumps({**run, "records": data},
+                                                               indent=1))
+        table = write_table(records, claims, os.path.join(stage, "table.md"), scaled)
+        for p, name in (("circle", "fig_circle.png"), ("figure8", "fig_figure8.png")):
+            plot_paths(traces, p, os.path.join(stage, name))
     say(f"done in {time.perf_counter() - t0:.1f} s; wrote {out_dir}/")
     return records, claims, table

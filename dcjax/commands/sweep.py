@@ -27,12 +27,20 @@ from dcjax.commands.config import (
     parse_controllers,
     parse_grid_axis,
     parse_int,
+    parse_name,
     parse_paths,
     parse_range,
     parse_sim_config,
     parse_vehicles,
 )
-from dcjax.commands.outputs import Progress, atomic_write, config_name, provenance, read_toml
+from dcjax.commands.outputs import (
+    Progress,
+    atomic_write,
+    config_name,
+    provenance,
+    read_toml,
+    writable_folder,
+)
 from dcjax.commands.sizing import DEFAULT_MAX_MEMORY_GB, check_size, forward_size, grid_rollouts
 from dcjax.commands.vehicle_file import vehicle_toml
 from dcjax.errors import DcjaxError, check_choice, check_keys
@@ -155,7 +163,7 @@ def parse_sweep(raw: dict, name: str = "sweep", config_dir: str = ".",
             raise DcjaxError(f"axis {axis!r} must be >= 0 {AXES[axis][1]}, got "
                              f"{float(values.min()):g}")
     config = _sim_config(vehicle_of, points, sim)
-    return SweepSpec(name=str(raw.get("name", name)), vehicles=tuple(vehicle_of),
+    return SweepSpec(name=parse_name(raw, name), vehicles=tuple(vehicle_of),
                      vehicle_of=vehicle_of, controllers=controllers, trajectories=trajectories,
                      axes=tuple(points), points=points, compensators=compensators,
                      config=config, chunk_size=chunk, raw=raw)
@@ -499,7 +507,7 @@ def run_sweep_file(path: str, out_dir: str | None = None, resume: bool = False,
                    max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> dict:
     """The `dcjax sweep` command: load, run, print a summary."""
     spec = load_sweep(path, max_memory_gb)
-    out_dir = out_dir or os.path.join("results", spec.name)
+    out_dir = writable_folder(out_dir or os.path.join("results", spec.name))
     meta = run_sweep(spec, out_dir, resume=resume, progress=progress, chunk_size=chunk_size)
     if jax.process_index() == 0:
         rate = meta["rollout_steps_per_s"]

@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 
-from dcjax.commands.outputs import pyplot
+from dcjax.commands.outputs import pyplot, save_figure
 from dcjax.model.controllers import CONTROLLER_LABELS
 
 COLORS = {"casc_pid": "tab:red", "pos_dc": "tab:orange", "diff_flat": "tab:blue",
@@ -51,7 +51,7 @@ def plot_against_axis(spec, rows, axis, out_file):
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out_file, dpi=110)
+    save_figure(fig, out_file, dpi=110)
     plt.close(fig)
 
 
@@ -82,7 +82,7 @@ def plot_heatmaps(spec, rows, x_axis, y_axis, out_file):
         ax.set(title=f"{v} {t}: {CONTROLLER_LABELS[c]}", xlabel=f"plant {x_axis} [ms]",
                ylabel=f"plant {y_axis} [ms]")
     fig.colorbar(mesh, ax=axes, label="RMSE [cm] (grey: diverged)")
-    fig.savefig(out_file, dpi=110)
+    save_figure(fig, out_file, dpi=110)
     plt.close(fig)
 
 
@@ -104,7 +104,7 @@ def plot_distribution(spec, rows, out_file):
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
-    fig.savefig(out_file, dpi=110)
+    save_figure(fig, out_file, dpi=110)
     plt.close(fig)
 
 

@@ -32,6 +32,7 @@ import optax
 from dcjax.commands.config import (
     SIM_KEYS,
     parse_int,
+    parse_name,
     parse_range,
     parse_sim_config,
     parse_trajectory_set,
@@ -44,6 +45,8 @@ from dcjax.commands.outputs import (
     provenance,
     pyplot,
     read_toml,
+    save_figure,
+    writable_folder,
 )
 from dcjax.commands.sizing import DEFAULT_MAX_MEMORY_GB, Size, check_size, gradient_size
 from dcjax.errors import DcjaxError, check_choice, check_keys, check_number
@@ -157,7 +160,7 @@ def parse_tune(raw: dict, name: str = "tune", config_dir: str = ".") -> TuneSpec
             parse_trajectory_set("test", raw.get("test", {}))]
     config = parse_sim_config(raw, checkpoint=gradient == "reverse")
     config = capacities_for_all(plants, config)
-    return TuneSpec(name=str(raw.get("name", name)), vehicle=vname, base=base, controller=cname,
+    return TuneSpec(name=parse_name(raw, name), vehicle=vname, base=base, controller=cname,
                     plants=plants, train=train, test=test, free=free,
                     bounds=bounds, optimizer=opt, gradient=gradient, config=config, raw=raw)
 
@@ -460,7 +463,7 @@ def plot_convergence(result: dict, out_file: str) -> None:
     ax2.legend(fontsize=8)
     ax2.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(out_file, dpi=110)
+    save_figure(fig, out_file, dpi=110)
     plt.close(fig)
 
 
@@ -475,8 +478,7 @@ def run_tune_file(path: str, out_dir: str | None = None, progress: bool = True,
     """The `dcjax tune` command."""
     spec = load_tune(path)
     check_size(f"the tune {spec.name!r}", tune_size(spec), max_memory_gb)
-    out_dir = out_dir or os.path.join("results", spec.name)
-    os.makedirs(out_dir, exist_ok=True)
+    out_dir = writable_folder(out_dir or os.path.join("results", spec.name))
     if os.path.exists(os.path.join(out_dir, "tune.json")) and not resume:
         raise DcjaxError(f"{out_dir} already holds a finished tune (tune.json): choose another "
                          "--out or delete it")

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import warnings
 
 import numpy as np
 
@@ -124,6 +125,9 @@ def _rows(mask) -> str:
 
 
 def _read_csv(path: str):
+    """The header and the rows of a CSV log. A last row with fewer fields than the header was
+    cut mid-row (a log whose writing stopped): it is dropped, with a warning that names it
+    (docs/errors.md)."""
     try:
         with open(path, newline="") as f:
             reader = csv.reader(f)
@@ -131,10 +135,17 @@ def _read_csv(path: str):
             body = list(reader)
     except FileNotFoundError as exc:
         raise DcjaxError(f"flight log {path!r} does not exist") from exc
-    except (OSError, UnicodeDecodeError) as exc:
+    except IsADirectoryError as exc:
+        raise DcjaxError(f"flight log {path!r} is a folder, not a file") from exc
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise DcjaxError(f"flight log {path!r} cannot be read: {exc}") from exc
     if not header:
         raise DcjaxError(f"flight log {path!r} is empty")
+    if body and len(body[-1]) < len(header):
+        warnings.warn(f"flight log {path!r}: its last row (row {len(body) + 1}) is cut short "
+                      f"({len(body[-1])} of {len(header)} fields): the row is dropped",
+                      stacklevel=3)
+        body = body[:-1]
     return header, body
 
 

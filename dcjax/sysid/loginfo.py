@@ -102,22 +102,27 @@ def _usd(path):
 
 
 def _csv(path):
-    import csv
+    from dcjax.sysid.flightlog import _column, _read_csv
 
-    try:
-        with open(path, newline="") as f:
-            reader = csv.reader(f)
-            header = next(reader, None) or []
-            if "t" not in header:
-                raise DcjaxError(f"log {path!r} has no column 't': not a NanoBench CSV")
-            k = header.index("t")
-            times = [float(row[k]) for row in reader if row]
-    except (OSError, ValueError) as exc:
-        raise DcjaxError(f"log {path!r} cannot be read as a NanoBench CSV: {exc}") from exc
+    header, body = _read_csv(path)           # a cut last row is dropped with a warning
+    if "t" not in header:
+        raise DcjaxError(f"log {path!r} has no column 't': not a NanoBench CSV")
+    if not body:
+        raise DcjaxError(f"log {path!r} has a header but no rows")
+    times = _column(path, header, body, "t")
+    if not np.all(np.isfinite(times)):
+        bad = np.flatnonzero(~np.isfinite(times))
+        raise DcjaxError(f"log {path!r}: column 't' is empty or not a number at row(s) "
+                         f"{', '.join(str(i + 2) for i in bad[:5])}")
+    if np.any(np.diff(times) <= 0):
+        bad = np.flatnonzero(np.diff(times) <= 0)
+        raise DcjaxError(f"log {path!r}: column 't' must increase strictly; it does not at "
+                         f"row(s) {', '.join(str(i + 3) for i in bad[:5])}")
     timing = _channel("", "", times)            # every column shares the time column's samples
     channels = [dataclasses.replace(timing, name=c, unit=CSV_UNITS.get(c, ""))
                 for c in header if c != "t"]
-    return (times[-1] - times[0]) if len(times) > 1 else 0.0, channels
+    return ((times[-1] - times[0]) if len(times) > 1 else 0.0, channels,
+            flight_notes(path, header, body))
 
 
 def _ulog(path):
@@ -170,14 +175,13 @@ def identify_use(fmt: str, channels) -> tuple:
     return tuple(out)
 
 
-def flight_notes(path: str) -> tuple:
-    """Sentences on a NanoBench flight: the firmware controller its log shows
-    (`replaylog.logged_controller`) and where its onboard streams drop out
+def flight_notes(path: str, header: list, body: list) -> tuple:
+    """Sentences on a NanoBench flight (its CSV header and rows): the firmware controller its
+    log shows (`replaylog.logged_controller`) and where its onboard streams drop out
     (`flightlog.onboard_dropout`), from the columns it has."""
-    from dcjax.sysid.flightlog import NANOBENCH_ONBOARD, _column, _read_csv, onboard_dropout
+    from dcjax.sysid.flightlog import NANOBENCH_ONBOARD, _column, onboard_dropout
     from dcjax.sysid.replaylog import COMMANDS, CONTROLLER_WORDS, logged_controller
 
-    header, body = _read_csv(path)
     if "t" not in header or len(body) < 3:
         return ()
     col = lambda names: np.stack([_column(path, header, body, c) for c in names], -1)  # noqa: E731
@@ -206,10 +210,10 @@ def log_info(path: str, fmt: str | None = None) -> LogInfo:
     if not os.path.exists(path):
         raise DcjaxError(f"log {path!r} does not exist")
     fmt = check_choice("format", fmt, FORMATS) if fmt else guess_format(path)
-    duration, channels = {"crazyflie_usd": _usd, "nanobench": _csv, "px4_ulog": _ulog}[fmt](path)
+    duration, channels, *notes = {"crazyflie_usd": _usd, "nanobench": _csv,
+                                  "px4_ulog": _ulog}[fmt](path)
     return LogInfo(path=path, format=fmt, duration_s=duration, channels=tuple(channels),
-                   identify=identify_use(fmt, channels),
-                   flight=flight_notes(path) if fmt == "nanobench" else ())
+                   identify=identify_use(fmt, channels), flight=notes[0] if notes else ())
 
 
 def format_info(info: LogInfo) -> str:
