@@ -94,7 +94,8 @@ def read_logs(spec: IdentifySpec, entries) -> list:
 
 def read_logs_noting_gaps(spec: IdentifySpec, entries) -> tuple[list, list]:
     """Each entry's windows, and one sentence per log that lacks an optional channel saying
-    what the fit then does without it."""
+    what the fit then does without it, or whose onboard streams drop out (those rows are not
+    used)."""
     out, notes = [], []
     for e in entries:
         log = load_log(e.path, spec.fmt, spec.columns, spec.acc_unit, start=e.start,
@@ -107,6 +108,10 @@ def read_logs_noting_gaps(spec: IdentifySpec, entries) -> tuple[list, list]:
                                  f"body velocity, and the log has no {_lacks(no_pose)}; drop "
                                  f"{name} from free")
         out.append(shooting.cut_windows(log, spec.windows, spec.motor_order, spec.cmap.vbat_ref))
+        if log.dropout_s is not None:
+            notes.append(f"{e.label}: its onboard streams drop out at {log.dropout_s:.2f} s "
+                         f"(filled in by extrapolation, not logged); the rows from there on "
+                         f"are not used.")
         if missing:
             notes.append(f"{e.label} has no {_lacks(missing)}"
                          + (f": its thrust is read at vbat_ref = {spec.cmap.vbat_ref:g} V, "
