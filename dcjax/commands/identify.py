@@ -35,6 +35,7 @@ from dcjax.commands.outputs import (
 )
 from dcjax.commands.vehicle_file import vehicle_toml
 from dcjax.errors import DcjaxError, check_keys, check_number, show
+from dcjax.sim.clock import check_precision
 from dcjax.sysid import shooting
 from dcjax.sysid.fit import (
     FREE,
@@ -174,6 +175,7 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
 
     loaded: optional (train, test) lists of `FlightLog`s used instead of reading the config's
     files (synthetic logs; the entries then only name them)."""
+    check_precision("float64")           # identification runs in float64
     say = Progress(progress).say
     t_start = time.perf_counter()
     stages, mark = {}, [t_start]

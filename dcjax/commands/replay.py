@@ -44,7 +44,7 @@ from dcjax.model import crazyflie_pid as fw
 from dcjax.model.trajectory import SetpointTrack
 from dcjax.model.vehicle import Vehicle, scale_delays
 from dcjax.sim import runner
-from dcjax.sim.clock import SimConfig, capacities_for_all
+from dcjax.sim.clock import SimConfig, capacities_for_all, check_precision
 from dcjax.sim.closed_loop import stack
 from dcjax.sim.firmware_trace import (
     held,
@@ -668,6 +668,7 @@ def replay(spec: ReplaySpec, out_dir: str | None, progress: bool = True,
 
     A flight that cannot be re-flown is excluded with its reason (in its record, and as a
     warning); the replay fails only when no flight is left."""
+    check_precision("float64")           # replay runs in float64, as identify
     say = Progress(progress).say
     started = time.perf_counter()
     flights = [load_replay_flight(e.path, spec.fmt, e.start, e.stop, c)

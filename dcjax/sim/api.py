@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import warnings
 
+import jax
 import numpy as np
 
 from dcjax.errors import DcjaxError
@@ -13,7 +14,7 @@ from dcjax.model.crazyflie_pid import CrazyfliePid
 from dcjax.model.trajectory import Trajectory, peak_thrust_to_weight
 from dcjax.model.vehicle import Vehicle
 from dcjax.sim import runner
-from dcjax.sim.clock import SimConfig, check_delays
+from dcjax.sim.clock import SimConfig, check_delays, check_precision
 from dcjax.sim.closed_loop import Metrics, Trace
 from dcjax.sim.validation import (
     validate_controller,
@@ -61,6 +62,7 @@ def _validate(vehicle, ctrl, traj, config):
     if not isinstance(config, SimConfig):
         raise DcjaxError(f"config must be a dcjax.SimConfig, got {type(config).__name__}")
     _validate_values(vehicle, ctrl, traj)
+    check_precision(config.dtype)
     check_delays(vehicle, config)          # also refuses loop rates that are not whole ticks
 
 
@@ -74,21 +76,53 @@ def _validate_values(vehicle, ctrl, traj):
     validate_trajectory(traj)
 
 
+def _numpy(tree):
+    """Results as NumPy arrays, as `rollout_batch` returns them (the pure `rollout` underneath
+    returns JAX arrays: jit, vmap or grad that one)."""
+    return jax.tree.map(np.asarray, tree)
+
+
 def simulate(vehicle: Vehicle, ctrl: Controller | CrazyfliePid | CrazyflieMellinger, traj: Trajectory,
              config: SimConfig = SimConfig(), strict_feasibility: bool = False) -> Metrics:
-    """Validate the inputs, then fly one rollout (jitted) and return its `Metrics`."""
+    """Validate the inputs, then fly one rollout (jitted) and return its tracking metrics.
+
+    Args:
+        vehicle: the plant, with its true delays and motor lag (`dcjax.crazyflie()`,
+            `dcjax.load_vehicle(...)`, ...).
+        ctrl: a chapter controller (`dcjax.comb_dc(vehicle)`, ...) or a firmware one
+            (`dcjax.crazyflie_pid()`, `dcjax.crazyflie_mellinger()`).
+        traj: the reference (`dcjax.circle()`, `dcjax.figure_eight()`, `dcjax.hover()`, ...).
+        config: static settings (horizon, physics step, integrator, dtype, ring-buffer
+            capacities). A float64 config needs JAX's 64-bit mode on (else a `DcjaxError`).
+        strict_feasibility: raise, instead of warning, when the reference needs more thrust
+            than the vehicle has.
+
+    Returns:
+        `Metrics` of NumPy scalars: rmse and max_err (m), diverged, diverged_at (s, −1 when
+        never). The first call for a config compiles (seconds); later calls with new values of
+        the same shapes do not.
+
+    Raises:
+        DcjaxError: for a value out of range, a delay beyond the ring buffers, a loop period
+            that is not a whole number of physics steps, or float64 without 64-bit mode.
+    """
     _validate(vehicle, ctrl, traj, config)
     check_feasible(vehicle, traj, config, strict_feasibility)
-    return runner.single_rollout_program(False)(vehicle, ctrl, traj, config=config)
+    return _numpy(runner.single_rollout_program(False)(vehicle, ctrl, traj, config=config))
 
 
 def simulate_trace(vehicle: Vehicle, ctrl: Controller | CrazyfliePid | CrazyflieMellinger, traj: Trajectory,
                    config: SimConfig = SimConfig(),
                    strict_feasibility: bool = False) -> tuple[Metrics, Trace]:
-    """Like `simulate`, also returning the `Trace` (every physics step) for plots."""
+    """Like `simulate`, also returning the `Trace`: the state, the reference and the motor
+    thrusts after every physics step, NumPy arrays of (steps, ...), for plots.
+
+    Returns:
+        (`Metrics`, `Trace`).
+    """
     _validate(vehicle, ctrl, traj, config)
     check_feasible(vehicle, traj, config, strict_feasibility)
-    return runner.single_rollout_program(True)(vehicle, ctrl, traj, config=config)
+    return _numpy(runner.single_rollout_program(True)(vehicle, ctrl, traj, config=config))
 
 
 def rollout_batch(vehicles: Vehicle, ctrls: Controller | CrazyfliePid | CrazyflieMellinger, trajs: Trajectory,
@@ -98,7 +132,19 @@ def rollout_batch(vehicles: Vehicle, ctrls: Controller | CrazyfliePid | Crazyfli
 
     Validated, then run by `dcjax.sim.runner.run_batch` (sharded over `devices`, default every
     local device; any batch size). Changing any leaf's values never recompiles; only a new
-    batch size or static structure does. Returns `Metrics` of NumPy arrays.
+    batch size or static structure does.
+
+    Args:
+        vehicles: stacked `Vehicle`s (`dcjax.stack([...])`), batch size n.
+        ctrls: stacked controllers of the same batch size; a leaf without the batch axis, or
+            of another length, is a `DcjaxError` naming it.
+        trajs: stacked trajectories of the same batch size.
+        config: static settings, shared by the batch.
+        devices: devices to shard over (default: every local device).
+        chunk_size: rollouts per compiled call (default: all in one).
+
+    Returns:
+        `Metrics` of NumPy arrays (n,), as `simulate` returns NumPy scalars.
     """
     _validate_values(vehicles, ctrls, trajs)
     return runner.run_batch(vehicles, ctrls, trajs, config, devices=devices,

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -96,6 +97,16 @@ class SimConfig:
     @property
     def jnp_dtype(self):
         return jnp.dtype(self.dtype)
+
+
+def check_precision(dtype: str) -> None:
+    """A float64 request runs in float64 or fails here: JAX computes in float32 unless 64-bit
+    mode is on (the CLI turns it on for float64 commands; from Python it is yours to turn on),
+    and would otherwise cast every float64 value down with a warning, a silent wrong result."""
+    if dtype == "float64" and not jax.config.jax_enable_x64:
+        raise DcjaxError("float64 was asked for, but JAX runs in float32: turn 64-bit mode on "
+                         "before the first computation, jax.config.update('jax_enable_x64', "
+                         "True), or run inside `with jax.enable_x64(True):`")
 
 
 @dataclasses.dataclass(frozen=True)

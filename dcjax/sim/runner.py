@@ -14,7 +14,8 @@ import os
 import jax
 import numpy as np
 
-from dcjax.sim.clock import SimConfig, check_delays
+from dcjax.errors import DcjaxError
+from dcjax.sim.clock import SimConfig, check_delays, check_precision
 from dcjax.sim.closed_loop import rollout, rollout_trace
 
 
@@ -55,11 +56,20 @@ def devices_of(devices=None) -> tuple:
 
 
 def batch_size(tree) -> int:
-    """The leading (batch) axis length shared by every leaf of `tree`."""
-    sizes = {np.shape(x)[0] for x in jax.tree.leaves(tree)}
-    if len(sizes) != 1:
-        raise ValueError(f"every leaf needs the same leading batch axis, got sizes {sorted(sizes)}")
-    return sizes.pop()
+    """The leading (batch) axis length shared by every leaf of `tree`; a DcjaxError naming the
+    leaf and the shapes for a leaf without one (an unstacked pytree) or with another length."""
+    first = {}
+    for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
+        name, shape = jax.tree_util.keystr(path), np.shape(leaf)
+        if not shape:
+            raise DcjaxError(f"batch leaf {name} has shape (): every leaf of a batch needs a "
+                             f"leading batch axis (stack single pytrees with dcjax.stack)")
+        first.setdefault(shape[0], (name, shape))
+    if len(first) != 1:
+        shown = "; ".join(f"{name} has shape {shape}" for name, shape in first.values())
+        raise DcjaxError(f"batch leaves disagree on the batch size: {shown} (every leaf needs the "
+                         f"same leading axis: dcjax.stack builds one)")
+    return next(iter(first))
 
 
 def padded_size(n: int, n_devices: int, at_least: int = 0) -> int:
@@ -182,9 +192,10 @@ def run_batch(vehicles, ctrls, trajs, config: SimConfig = SimConfig(), *, trace:
     Returns:
         `Metrics` of NumPy arrays (n,), or (Metrics, Trace) with trace=True.
     """
+    check_precision(config.dtype)
     check_delays(vehicles, config)
     devices = devices_of(devices)
-    n = batch_size((vehicles, ctrls, trajs))
+    n = batch_size({"vehicles": vehicles, "controllers": ctrls, "trajectories": trajs})
     chunk = n if chunk_size is None else max(1, int(chunk_size))
     size = padded_size(min(chunk, n), len(devices), pad_to)
     program, shard = rollout_program(config, trace, devices)
