@@ -59,9 +59,7 @@ def test_the_version_is_the_newest_changelog_entry_and_the_cli_says_it(capsys):
     newest = re.search(r"^## \[(\d+\.\d+\.\d+)\] - \d{4}-\d{2}-\d{2}$",
                        (REPO / "CHANGELOG.md").read_text(), re.MULTILINE)
     assert newest and newest.group(1) == dcjax.__version__
-    with pytest.raises(SystemExit) as done:
-        main(["--version"])
-    assert done.value.code == 0
+    assert main(["--version"]) == 0
     assert capsys.readouterr().out.strip() == f"dcjax {dcjax.__version__}"
 
 

@@ -408,8 +408,8 @@ def evaluate(spec: IdentifySpec, plant_path: str, out_dir: str | None,
         print(f"evaluate {plant_path} on {spec.name}: train NRMSE {fmt_estimate(sets['train_nrmse'])}; "
               f"test NRMSE {fmt_estimate(sets['test_nrmse'])}")
     if out_dir:
-        atomic_write(os.path.join(writable_folder(out_dir), "evaluate.json"),
-                     json.dumps(result, indent=2) + "\n")
+        os.makedirs(out_dir, exist_ok=True)
+        atomic_write(os.path.join(out_dir, "evaluate.json"), json.dumps(result, indent=2) + "\n")
     return result
 
 

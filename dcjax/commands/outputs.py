@@ -36,14 +36,16 @@ def read_toml(path: str, kind: str) -> dict:
 
 
 def writable_folder(path: str, what: str = "output folder") -> str:
-    """Create (or find) an output folder and prove it writable by writing and removing a file in
-    it, before any work; a DcjaxError names the path and why not: it is a file, it lies below a
-    file, or it cannot be written."""
+    """Prove an output folder writable before any work: create it (or find it), write and
+    remove a file in it, and remove again the folders this check made (a run that is refused
+    later leaves nothing behind). A DcjaxError names the path and why not: it is a file, it
+    lies below a file, or it cannot be written."""
     full = os.path.abspath(path)
     if os.path.exists(full) and not os.path.isdir(full):
         raise DcjaxError(f"{what} {path!r} is a file, not a folder")
-    above = full
+    above, made = full, []
     while not os.path.exists(above):
+        made.append(above)
         above = os.path.dirname(above)
     if not os.path.isdir(above):
         raise DcjaxError(f"{what} {path!r} is below a file ({above!r})")
@@ -55,6 +57,10 @@ def writable_folder(path: str, what: str = "output folder") -> str:
         os.remove(probe)
     except OSError as exc:
         raise DcjaxError(f"{what} {path!r} cannot be written: {exc.strerror or exc}") from None
+    finally:
+        for folder in made:                  # deepest first
+            with contextlib.suppress(OSError):
+                os.rmdir(folder)
     return path
 
 

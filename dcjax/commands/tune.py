@@ -479,6 +479,7 @@ def run_tune_file(path: str, out_dir: str | None = None, progress: bool = True,
     spec = load_tune(path)
     check_size(f"the tune {spec.name!r}", tune_size(spec), max_memory_gb)
     out_dir = writable_folder(out_dir or os.path.join("results", spec.name))
+    os.makedirs(out_dir, exist_ok=True)
     if os.path.exists(os.path.join(out_dir, "tune.json")) and not resume:
         raise DcjaxError(f"{out_dir} already holds a finished tune (tune.json): choose another "
                          "--out or delete it")

@@ -19,6 +19,7 @@ from dcjax.sysid.flightlog import (
     NANOBENCH_ONBOARD,
     _column,
     _read_csv,
+    _rows,
     load_log,
     onboard_dropout,
 )
@@ -217,6 +218,10 @@ def load_replay_flight(path: str, fmt: str = "nanobench", start: float | None = 
                          f"more")
     col = lambda names: np.stack([_column(path, header, body, c) for c in names], -1)  # noqa: E731
     t = _column(path, header, body, "t")
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        bad = ~np.isfinite(t) | np.append(False, ~(np.diff(t) > 0))
+        raise DcjaxError(f"flight log {path!r}: column 't' must be numbers that increase "
+                         f"strictly; it does not at {_rows(bad)}")
     t = t - t[0]
     _check_bounds(path, t, start, stop)
     pos, motors = col(("px", "py", "pz")), col(NANOBENCH["motors"])
@@ -266,11 +271,15 @@ def load_replay_flight(path: str, fmt: str = "nanobench", start: float | None = 
     rows = slice(a, b)
     if flown != shown:
         return result(rows, f"the log shows {CONTROLLER_WORDS[shown]}, not {flown}")
+    named = {"px": pos[:, 0], "py": pos[:, 1], "pz": pos[:, 2],
+             **{c: estimate[:, k] for k, c in enumerate(ESTIMATE)}}
+    for column, values in named.items():
+        bad = np.zeros(t.shape, bool)
+        bad[rows] = ~np.isfinite(values[rows])
+        if np.any(bad):
+            return result(rows, f"column {column!r} is empty or not a number in the segment "
+                                f"at {_rows(bad)}")
     gap = np.linalg.norm(estimate[rows] - pos[rows], axis=1)
-    if not np.all(np.isfinite(gap)):
-        bad = np.flatnonzero(~np.isfinite(gap))
-        return result(rows, f"the Vicon pose or the onboard estimate is not a number at "
-                            f"t = {t[a + bad[0]]:.2f} s ({len(bad)} row(s) of the segment)")
     if np.max(gap) > ESTIMATE_LIMIT_M:
         worst = int(np.argmax(gap))
         return result(rows, f"the onboard estimate and Vicon disagree by {gap[worst]:.2f} m at "

@@ -8,6 +8,8 @@ a z-up world (docs/identify.md, "Log formats").
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from dcjax.errors import DcjaxError
@@ -30,10 +32,30 @@ def source(topics: dict, key: str):
                  and any(k == f or k.startswith(f + "[") for k in topics[t][1])), None)
 
 
+ULOG_HEADER_BYTES = 16        # magic (7), version (1), timestamp (8)
+
+
+def cut_message(path: str) -> tuple[int, int] | None:
+    """Where a ULog file ends inside a message, (the message's offset, the bytes it lacks), or
+    None when its last message ends with the file. After the 16-byte header every message is
+    (uint16 size, uint8 type, size bytes), so the chain of sizes must end exactly at the file's
+    end; a file cut short (a log whose writing stopped, a partial copy) ends inside one."""
+    with open(path, "rb") as f:
+        data = f.read()
+    offset = ULOG_HEADER_BYTES
+    while offset + 3 <= len(data):
+        size = int.from_bytes(data[offset:offset + 2], "little")
+        if offset + 3 + size > len(data):
+            return offset, offset + 3 + size - len(data)
+        offset += 3 + size
+    return (offset, 3 - (len(data) - offset)) if offset < len(data) else None
+
+
 def read_ulog(path: str) -> tuple[float, dict]:
     """(duration s, {topic: (t (N,) s, {field: (N,)})}); a topic logged in several instances
-    is named "topic[i]" for instance i > 0. Raises DcjaxError for a file pyulog cannot read,
-    or when pyulog is not installed (naming the extra to install)."""
+    is named "topic[i]" for instance i > 0. Raises DcjaxError for a file pyulog cannot read, a
+    file that ends inside a message (`cut_message`: it says where the topics' samples end), or
+    when pyulog is not installed (naming the extra to install)."""
     try:
         from pyulog import ULog
     except ImportError as exc:
@@ -51,6 +73,14 @@ def read_ulog(path: str) -> tuple[float, dict]:
         t = (np.asarray(d.data["timestamp"], np.float64) - start) * 1e-6
         fields = {k: np.asarray(v, np.float64) for k, v in d.data.items() if k != "timestamp"}
         topics[name] = (t, fields)
+    cut = cut_message(path)
+    if cut is not None:
+        ends = [t[-1] for t, _ in topics.values() if t.size]
+        ends = float(np.median(ends)) if ends else 0.0
+        raise DcjaxError(f"ULog file {path!r} ends early: it is cut inside a message at byte "
+                         f"{cut[0]} of {os.path.getsize(path)} ({cut[1]} bytes missing); its "
+                         f"topics' samples end at {ends:.2f} s (the median topic's last), a log "
+                         f"whose writing stopped or a partial copy")
     return (ulog.last_timestamp - start) * 1e-6, topics
 
 

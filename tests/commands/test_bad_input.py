@@ -53,6 +53,9 @@ def test_an_out_that_cannot_be_written_is_refused(capsys):
 def test_the_write_check_leaves_nothing_behind(tmp_path):
     out = tmp_path / "new" / "folder"
     writable_folder(str(out))
+    assert os.listdir(tmp_path) == []               # the folders it made are gone again
+    out.mkdir(parents=True)
+    writable_folder(str(out))
     assert out.is_dir() and os.listdir(out) == []
     with pytest.raises(DcjaxError, match="is a file"):
         writable_folder(__file__)
@@ -141,3 +144,29 @@ def test_outputs_are_replaced_whole_and_a_failed_run_leaves_the_earlier_ones(tmp
             (tmp_path / os.path.basename(stage) / "half.json").write_text("{")
             raise RuntimeError("killed")
     assert sorted(os.listdir(out)) == ["result.json"] and sorted(os.listdir(tmp_path)) == ["run"]
+
+
+def test_a_ulog_cut_short_is_refused_saying_where_it_ends(tmp_path, capsys):
+    pytest.importorskip("pyulog")
+    whole = os.path.join(REPO, "tests", "data", "px4_sample_log_small.ulg")
+    half = tmp_path / "half.ulg"
+    half.write_bytes(open(whole, "rb").read()[:460000])
+    one_error(capsys, ["log", "info", str(half)], "ends early: it is cut inside a message")
+    assert main(["log", "info", whole]) == 0
+
+
+def test_nan_in_the_vicon_pose_names_the_column_and_rows(tmp_path, capsys):
+    import csv
+
+    rows = list(csv.DictReader(open(NANOBENCH_EXCERPT)))
+    for r in rows[100:103]:
+        r["px"] = "nan"
+    bad = tmp_path / "nan_vicon.csv"
+    with open(bad, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    cfg = tmp_path / "replay.toml"
+    cfg.write_text(f'[logs]\nflights = [{{ path = "{bad}", start = 0.5, stop = 2.5 }}]\n')
+    one_error(capsys, ["replay", str(cfg), "--out", str(tmp_path / "o")],
+              "nan_vicon: column 'px' is empty or not a number in the segment at rows 102, 103")

@@ -117,9 +117,11 @@ def test_programs_ask_for_the_faster_cpu_codegen_and_fly_the_same_rollouts():
                        out_shardings=shard)
     args = jax.device_put(args, shard)
     ours, theirs = (p.lower(*args).compile().as_text() for p in (program, defaults))
-    assert "__ynn_fusion" in theirs and "__ynn_fusion" not in ours
+    assert "__ynn_fusion" not in ours
     np.testing.assert_allclose(np.asarray(program(*args).rmse),
                                np.asarray(defaults(*args).rmse), rtol=1e-5)
+    if "__ynn_fusion" not in theirs:     # XLA's CPU heuristics differ by processor
+        pytest.skip("on this processor XLA's defaults hand no fusion to YNNPACK either")
 
 
 def test_float32_rollout_stays_float32_with_x64_enabled():
