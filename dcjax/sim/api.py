@@ -82,8 +82,9 @@ def _numpy(tree):
     return jax.tree.map(np.asarray, tree)
 
 
-def simulate(vehicle: Vehicle, ctrl: Controller | CrazyfliePid | CrazyflieMellinger, traj: Trajectory,
-             config: SimConfig = SimConfig(), strict_feasibility: bool = False) -> Metrics:
+def simulate(vehicle: Vehicle, ctrl: Controller | CrazyfliePid | CrazyflieMellinger,
+             traj: Trajectory, config: SimConfig = SimConfig(),
+             strict_feasibility: bool = False) -> Metrics:
     """Validate the inputs, then fly one rollout (jitted) and return its tracking metrics.
 
     Args:
@@ -111,8 +112,8 @@ def simulate(vehicle: Vehicle, ctrl: Controller | CrazyfliePid | CrazyflieMellin
     return _numpy(runner.single_rollout_program(False)(vehicle, ctrl, traj, config=config))
 
 
-def simulate_trace(vehicle: Vehicle, ctrl: Controller | CrazyfliePid | CrazyflieMellinger, traj: Trajectory,
-                   config: SimConfig = SimConfig(),
+def simulate_trace(vehicle: Vehicle, ctrl: Controller | CrazyfliePid | CrazyflieMellinger,
+                   traj: Trajectory, config: SimConfig = SimConfig(),
                    strict_feasibility: bool = False) -> tuple[Metrics, Trace]:
     """Like `simulate`, also returning the `Trace`: the state, the reference and the motor
     thrusts after every physics step, NumPy arrays of (steps, ...), for plots.
@@ -125,8 +126,8 @@ def simulate_trace(vehicle: Vehicle, ctrl: Controller | CrazyfliePid | Crazyflie
     return _numpy(runner.single_rollout_program(True)(vehicle, ctrl, traj, config=config))
 
 
-def rollout_batch(vehicles: Vehicle, ctrls: Controller | CrazyfliePid | CrazyflieMellinger, trajs: Trajectory,
-                  config: SimConfig = SimConfig(), devices=None,
+def rollout_batch(vehicles: Vehicle, ctrls: Controller | CrazyfliePid | CrazyflieMellinger,
+                  trajs: Trajectory, config: SimConfig = SimConfig(), devices: list | None = None,
                   chunk_size: int | None = None) -> Metrics:
     """Many rollouts in one compiled call: every leaf carries a leading batch axis (see `stack`).
 
@@ -140,7 +141,7 @@ def rollout_batch(vehicles: Vehicle, ctrls: Controller | CrazyfliePid | Crazyfli
             of another length, is a `DcjaxError` naming it.
         trajs: stacked trajectories of the same batch size.
         config: static settings, shared by the batch.
-        devices: devices to shard over (default: every local device).
+        devices: the JAX devices to shard over (default: every local device).
         chunk_size: rollouts per compiled call (default: all in one).
 
     Returns:
