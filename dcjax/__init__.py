@@ -12,6 +12,7 @@ Quick start::
     print(metrics.rmse)   # m
 """
 
+from dcjax.commands.library import identify, margin, replay, tune
 from dcjax.commands.vehicle_file import load_vehicle, vehicle_toml
 from dcjax.errors import DcjaxError
 from dcjax.model.controllers import (
@@ -33,6 +34,7 @@ from dcjax.model.trajectory import Trajectory, circle, figure_eight, hover, make
 from dcjax.model.vehicle import Vehicle, crazyflie, intel_aero, make_vehicle
 from dcjax.sim.api import batch_summary, rollout_batch, simulate, simulate_trace
 from dcjax.sim.clock import SimConfig, check_delays
+from dcjax.sim.runner import enable_compilation_cache
 from dcjax.sim.closed_loop import Metrics, Trace, rollout, rollout_trace, stack
 
 __version__ = "0.6.0"   # CHANGELOG.md names each release
@@ -44,5 +46,6 @@ __all__ = [
     "crazyflie_pid", "diff_flat", "figure_eight", "hover", "intel_aero",
     "lead_times", "load_vehicle", "make_trajectory", "make_vehicle", "mixer_dc", "pos_dc",
     "rollout", "rollout_batch", "rollout_trace", "simulate", "simulate_trace", "stack",
-    "vehicle_toml", "with_parameters",
+    "vehicle_toml", "with_parameters", "replay", "identify", "tune", "margin",
+    "enable_compilation_cache",
 ]

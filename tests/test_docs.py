@@ -76,3 +76,19 @@ def test_every_docs_page_is_in_the_site_navigation():
     nav = (REPO / "mkdocs.yml").read_text()
     pages = {p.name for p in (REPO / "docs").glob("*.md")}
     assert pages == set(re.findall(r"(\w+\.md)", nav)), pages
+
+
+def test_the_package_tree_on_the_api_page_lists_every_module():
+    """docs/api.md's tree names every module of the package, in its folder."""
+    text = (REPO / "docs" / "api.md").read_text()
+    tree = text[text.index("```text\ndcjax/"):].split("```", 2)[1]
+    listed, folder = set(), ""
+    for line in tree.splitlines()[2:]:
+        name = line.strip().split()[0] if line.strip() else ""
+        if name.endswith("/"):
+            folder = name
+        elif name.endswith(".py"):
+            listed.add((folder if line.startswith("    ") else "") + name)
+    modules = {str(p.relative_to(REPO / "dcjax")) for p in (REPO / "dcjax").rglob("*.py")
+               if p.name != "__init__.py" or p.parent == REPO / "dcjax"}
+    assert modules <= listed, sorted(modules - listed)

@@ -175,6 +175,23 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
 
     loaded: optional (train, test) lists of `FlightLog`s used instead of reading the config's
     files (synthetic logs; the entries then only name them)."""
+    say = Progress(progress).say
+    fit, result, plant = identify_fit(spec, progress, loaded)
+    if out_dir:
+        write_outputs(spec, fit, result, plant, out_dir)
+        say(f"  wrote {out_dir}/identify.json, " + ("plant.toml, " if plant is not None else "")
+            + "loss_surface.png, per_log.png, fit_test.png")
+    if plant is None:
+        where = f"identify.json and the plots are in {out_dir}" if out_dir else "nothing written"
+        raise DcjaxError(f"the identified plant is not a valid vehicle, so there is no plant.toml "
+                         f"({result['plant_refused']}); {where}")
+    return result
+
+
+def identify_fit(spec: IdentifySpec, progress: bool = True, loaded: tuple | None = None):
+    """The fit of `identify`, writing nothing: (fit, identify.json's record, the plant as a
+    `Vehicle` or None when the estimates make no valid vehicle, with `plant_refused` saying
+    why)."""
     check_precision("float64")           # identification runs in float64
     say = Progress(progress).say
     t_start = time.perf_counter()
@@ -209,15 +226,7 @@ def identify(spec: IdentifySpec, out_dir: str | None, progress: bool = True,
     say(f"  train NRMSE {fmt_estimate(result['train_nrmse'])}; test NRMSE {fmt_estimate(result['test_nrmse'])} "
         f"({result['seconds']:.1f} s: " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
         + ")")
-    if out_dir:
-        write_outputs(spec, fit, result, plant, out_dir)
-        say(f"  wrote {out_dir}/identify.json, " + ("plant.toml, " if plant is not None else "")
-            + "loss_surface.png, per_log.png, fit_test.png")
-    if plant is None:
-        where = f"identify.json and the plots are in {out_dir}" if out_dir else "nothing written"
-        raise DcjaxError(f"the identified plant is not a valid vehicle, so there is no plant.toml "
-                         f"({result['plant_refused']}); {where}")
-    return result
+    return fit, result, plant
 
 
 def fit_record(spec: IdentifySpec, fit: Fit) -> dict:

@@ -305,9 +305,10 @@ def search_vehicle(spec: MarginSpec, vehicle: Vehicle, on_done=None, devices=Non
     return records
 
 
-def run_margin(spec: MarginSpec, out_dir: str, progress: bool = True) -> dict:
-    """Search every vehicle, write margin.json, margin.md and margin.png."""
-    writable_folder(out_dir)
+def run_margin(spec: MarginSpec, out_dir: str | None, progress: bool = True) -> dict:
+    """Search every vehicle; write margin.json, margin.md and margin.png when out_dir."""
+    if out_dir:
+        writable_folder(out_dir)
     t0 = time.perf_counter()
     records = []
     bar = Progress(progress).bar(f"margin {spec.name}")
@@ -319,11 +320,17 @@ def run_margin(spec: MarginSpec, out_dir: str, progress: bool = True) -> dict:
               "budget_cm": spec.budget_m * 100, "compensators": spec.compensators,
               "duration_s": spec.config.duration, "delay_read": spec.config.delay_read,
               "wall_s": time.perf_counter() - t0, "records": records}
+    if out_dir:
+        write_margin(result, out_dir)
+    return result
+
+
+def write_margin(result: dict, out_dir: str) -> None:
+    """margin.json, margin.md and margin.png, replacing out_dir whole."""
     with replaced_folder(out_dir) as stage:
         atomic_write(os.path.join(stage, "margin.json"), json.dumps(result, indent=1))
         atomic_write(os.path.join(stage, "margin.md"), margin_table(result))
         plot_margins(result, os.path.join(stage, "margin.png"))
-    return result
 
 
 def _cell(rec) -> str:

@@ -664,10 +664,22 @@ def replay_size(spec: ReplaySpec, flights: list[ReplayFlight]) -> Size:
 
 def replay(spec: ReplaySpec, out_dir: str | None, progress: bool = True,
            max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> dict:
-    """Re-fly every flight; write replay.json, replay.md and the plots when out_dir.
+    """Re-fly every flight (`replay_flights`); write replay.json, replay.md and the plots when
+    out_dir. Returns replay.json's record."""
+    result, ordered = replay_flights(spec, progress, max_memory_gb)
+    if out_dir:
+        with replaced_folder(out_dir) as stage:
+            write_outputs(spec, result, ordered, stage)
+        Progress(progress).say(f"  wrote {out_dir}/replay.json, replay.md and "
+                               f"{sum(not r['excluded'] for r in ordered)} plots")
+    return result
 
-    A flight that cannot be re-flown is excluded with its reason (in its record, and as a
-    warning); the replay fails only when no flight is left."""
+
+def replay_flights(spec: ReplaySpec, progress: bool = True,
+                   max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> tuple[dict, list]:
+    """Re-fly every flight, writing nothing: (replay.json's record, the per-flight records with
+    their plot data). A flight that cannot be re-flown is excluded with its reason (in its
+    record, and as a warning); the replay fails only when no flight is left."""
     check_precision("float64")           # replay runs in float64, as identify
     say = Progress(progress).say
     started = time.perf_counter()
@@ -732,11 +744,7 @@ def replay(spec: ReplaySpec, out_dir: str | None, progress: bool = True,
         for r in result["flights"]:
             if r["excluded"] is None and spec.whatif:
                 r["margin_spread"] = margin_spread(r)
-    if out_dir:
-        with replaced_folder(out_dir) as stage:
-            write_outputs(spec, result, ordered, stage)
-        say(f"  wrote {out_dir}/replay.json, replay.md and {len(flown)} plots ({seconds:.1f} s)")
-    return result
+    return result, ordered
 
 
 def write_outputs(spec: ReplaySpec, result: dict, ordered: list[dict], out_dir: str) -> None:

@@ -473,6 +473,13 @@ def tune_size(spec: TuneSpec) -> Size:
                          len(spec.free), spec.gradient, spec.config.dtype)
 
 
+def write_tune(result: dict, out_dir: str) -> None:
+    """tune.json and convergence.png (beside a resumable tune's state)."""
+    os.makedirs(out_dir, exist_ok=True)
+    atomic_write(os.path.join(out_dir, "tune.json"), json.dumps(result, indent=1))
+    plot_convergence(result, os.path.join(out_dir, "convergence.png"))
+
+
 def run_tune_file(path: str, out_dir: str | None = None, progress: bool = True,
                   resume: bool = False, max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> dict:
     """The `dcjax tune` command."""
@@ -485,8 +492,7 @@ def run_tune_file(path: str, out_dir: str | None = None, progress: bool = True,
                          "--out or delete it")
     result = tune(spec, progress=progress, state_path=os.path.join(out_dir, "tune_state.json"),
                   resume=resume)
-    atomic_write(os.path.join(out_dir, "tune.json"), json.dumps(result, indent=1))
-    plot_convergence(result, os.path.join(out_dir, "convergence.png"))
+    write_tune(result, out_dir)
     print(f"{spec.name}: train RMSE {result['initial_rmse_m']['train'] * 100:.3f} → "
           f"{result['final_rmse_m']['train'] * 100:.3f} cm, held-out "
           f"{result['initial_rmse_m']['test'] * 100:.3f} → "

@@ -41,10 +41,20 @@ def configure_jax(devices: int | None = None, cache: bool = True) -> None:
                                    num_processes=int(os.environ["DCJAX_NUM_PROCESSES"]),
                                    process_id=int(os.environ["DCJAX_PROCESS_ID"]))
     if cache:
-        cache_dir = os.environ.get("DCJAX_CACHE_DIR",
-                                   os.path.join(os.path.expanduser("~"), ".cache", "dcjax", "xla"))
-        jax.config.update("jax_compilation_cache_dir", cache_dir)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        enable_compilation_cache()
+
+
+def enable_compilation_cache(cache_dir: str | None = None) -> str:
+    """Keep JAX's compiled programs on disk, so that a new process (a notebook after a kernel
+    restart, the next command) does not compile them again: `dcjax.enable_compilation_cache()`
+    once, before the first rollout. cache_dir: default `DCJAX_CACHE_DIR`, else
+    ~/.cache/dcjax/xla, the commands' own. Returns the folder. Process-wide JAX configuration:
+    call it from a notebook or script, never from a library module."""
+    cache_dir = cache_dir or os.environ.get(
+        "DCJAX_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "dcjax", "xla"))
+    jax.config.update("jax_compilation_cache_dir", cache_dir)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return cache_dir
 
 
 def devices_of(devices=None) -> tuple:

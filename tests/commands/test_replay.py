@@ -428,3 +428,17 @@ def test_candidate_plants_are_checked_against_every_flight(flown, tmp_path):
     spread = record["margin_spread"]["mixer_delay"]["grows_10pct_at"]
     assert spread["min"] == grows and spread["off_grid"] == (grows is None)
     assert "## Plants" in (tmp_path / "out" / "replay.md").read_text()
+
+
+def test_replay_as_a_python_function_returns_data_and_writes_only_when_asked(flown, tmp_path):
+    import dcjax
+
+    folder, log, plant, _ = flown
+    result = dcjax.replay({"vehicle": str(plant), "logs": {"flights": [str(log)]}})
+    assert result.flights[0].replay_error_m < 1e-3 and result.flights[0].controller == (
+        "crazyflie_pid")
+    assert not (tmp_path / "out").exists()
+    result.write(str(tmp_path / "out"))
+    written = json.loads((tmp_path / "out" / "replay.json").read_text())
+    assert written["flights"][0]["ratio"] == pytest.approx(result.flights[0].ratio)
+    assert (tmp_path / "out" / "synthetic_circle.png").stat().st_size > 0

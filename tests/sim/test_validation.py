@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -213,3 +214,22 @@ def markdown_table() -> str:
 
 if __name__ == "__main__":
     print(markdown_table())
+
+
+def test_a_float64_request_without_64_bit_mode_fails_instead_of_running_in_float32():
+    with jax.enable_x64(False):
+        with pytest.raises(DcjaxError, match="float64 was asked for, but JAX runs in float32"):
+            dcjax.simulate(dcjax.crazyflie(), dcjax.comb_dc(dcjax.crazyflie()), dcjax.hover(),
+                           SimConfig(duration=0.1, dtype="float64"))
+
+
+def test_an_unstacked_batch_leaf_is_named_with_its_shape():
+    veh, ctrl, path = dcjax.crazyflie(), dcjax.comb_dc(dcjax.crazyflie()), dcjax.hover()
+    with pytest.raises(DcjaxError, match=r"batch leaf \['controllers'\]\.kp has shape \(\)"):
+        dcjax.rollout_batch(dcjax.stack([veh, veh]), ctrl, dcjax.stack([path, path]),
+                            SimConfig(duration=0.1))
+    with pytest.raises(DcjaxError, match=r"batch leaves disagree on the batch size: "
+                                         r"\['controllers'\]\.kp has shape \(3,\); "
+                                         r"\['trajectories'\]\.center has shape \(2, 3\)"):
+        dcjax.rollout_batch(dcjax.stack([veh, veh]), dcjax.stack([ctrl] * 3),
+                            dcjax.stack([path, path]), SimConfig(duration=0.1))

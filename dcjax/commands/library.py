@@ -1,0 +1,144 @@
+"""The commands as Python functions: `dcjax.replay`, `dcjax.identify`, `dcjax.tune` and
+`dcjax.margin` take the same vocabulary as their TOML configs (a path, or a dict whose relative
+paths count from the current folder), return the outputs' data, and write nothing unless asked
+(`result.write(out_dir)`); no progress is shown unless asked.
+
+Precision is the config's: replay and identification run in float64, a tune or a margin search
+in the dtype its config names. Each function runs inside `jax.enable_x64` when its config asks
+for float64, so a float64 request is a float64 run whatever JAX's global mode.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+
+import jax
+
+from dcjax.commands.outputs import config_name, read_toml
+from dcjax.errors import DcjaxError, show
+
+
+class Record(dict):
+    """A dict of one output record whose keys read as attributes too
+    (`result.flights[0].ratio`); nested dicts and lists of dicts become Records as well."""
+
+    def __getattr__(self, key):
+        try:
+            return self[key]
+        except KeyError:
+            raise AttributeError(f"no field {key!r}; fields: {sorted(self)}") from None
+
+    @classmethod
+    def of(cls, value):
+        if isinstance(value, dict):
+            return cls({k: cls.of(v) for k, v in value.items()})
+        if isinstance(value, list):
+            return [cls.of(v) for v in value]
+        return value
+
+
+@dataclasses.dataclass
+class Result:
+    """A command's outputs as data: `data` (the JSON record, as a `Record`), and `write`,
+    which writes the command's files into a folder (replacing it whole)."""
+
+    command: str
+    data: Record
+    _writer: object = dataclasses.field(repr=False, default=None)
+
+    def __getattr__(self, key):
+        if key.startswith("_") or key in ("command", "data"):
+            raise AttributeError(key)
+        return getattr(self.data, key)
+
+    def write(self, out_dir: str) -> str:
+        """Write the command's output files into out_dir (the CLI's outputs); returns it."""
+        from dcjax.commands.outputs import writable_folder
+
+        self._writer(writable_folder(out_dir))
+        return out_dir
+
+
+def _config(config, kind: str) -> tuple[dict, str, str]:
+    """(raw dict, name, folder its relative paths count from) of a path or a dict."""
+    if isinstance(config, (str, os.PathLike)):
+        path = os.fspath(config)
+        return read_toml(path, kind), config_name(path), os.path.dirname(os.path.abspath(path))
+    if isinstance(config, dict):
+        return dict(config), kind, os.getcwd()
+    raise DcjaxError(f"a {kind} config must be a TOML file's path or a dict, got {show(config)}")
+
+
+def _precision(dtype: str):
+    return jax.enable_x64(True) if dtype == "float64" else contextlib.nullcontext()
+
+
+def replay(config, *, progress: bool = False, max_memory_gb: float | None = None) -> Result:
+    """Re-fly logged flights with the vehicle's firmware controller (docs/replay.md), in
+    float64. Returns a `Result`: `.flights` (one record per flight: `ratio`, `replay_error_m`,
+    `predicted_z_offset_m`, `whatif`, ...), `.plants` with candidate plants; `.write(out_dir)`
+    writes replay.json, replay.md and the plots."""
+    from dcjax.commands import replay as command
+    from dcjax.commands.sizing import DEFAULT_MAX_MEMORY_GB
+
+    from dcjax.commands.outputs import replaced_folder
+
+    raw, name, folder = _config(config, "replay")
+    with jax.enable_x64(True):
+        spec = command.parse_replay(raw, name=name, config_dir=folder)
+        result, ordered = command.replay_flights(spec, progress,
+                                                 max_memory_gb or DEFAULT_MAX_MEMORY_GB)
+
+    def write(out_dir):
+        with replaced_folder(out_dir) as stage:
+            command.write_outputs(spec, result, ordered, stage)
+
+    return Result("replay", Record.of(result), write)
+
+
+def identify(config, *, progress: bool = False) -> Result:
+    """Identify a vehicle's actuation delay, motor lag and thrust map from its logs
+    (docs/identify.md), in float64. Returns a `Result`: `.estimates`, `.per_log`,
+    `.train_nrmse`, ...; `.vehicle` is the identified `Vehicle` (None when the estimates make
+    no valid vehicle, `.plant_refused` says why); `.write(out_dir)` writes identify.json,
+    plant.toml and the plots."""
+    from dcjax.commands import identify as command
+
+    raw, name, folder = _config(config, "identify")
+    with jax.enable_x64(True):
+        spec = command.parse_identify(raw, name=name, config_dir=folder)
+        fit, result, plant = command.identify_fit(spec, progress)
+    out = Result("identify", Record.of(result),
+                 lambda out_dir: command.write_outputs(spec, fit, result, plant, out_dir))
+    out.data["vehicle"] = plant         # the identified Vehicle (None: no valid vehicle)
+    return out
+
+
+def tune(config, *, progress: bool = False) -> Result:
+    """Tune the delay compensation by gradient descent (docs/tune.md), in the config's dtype.
+    Returns a `Result`: `.final_lead_times`, `.final_rmse_m`, `.history`, ...;
+    `.write(out_dir)` writes tune.json and convergence.png."""
+    from dcjax.commands import tune as command
+
+    raw, name, folder = _config(config, "tune")
+    spec = command.parse_tune(raw, name=name, config_dir=folder)
+    with _precision(spec.config.dtype):
+        result = command.tune(spec, progress=progress)
+    return Result("tune", Record.of(result), lambda out: command.write_tune(result, out))
+
+
+def margin(config=None, *, progress: bool = False, **keys) -> Result:
+    """Delay margins: how much more Δ_f, Δ_η or delay scale each controller tolerates within an
+    RMSE budget (docs/margin.md). `config`: a path or dict (None: the defaults); `keys`
+    override its keys (`vehicles=["crazyflie"]`, `margins=["mixer_delay"]`, ...). Returns a
+    `Result`: `.records`; `.write(out_dir)` writes margin.json, margin.md and margin.png."""
+    from dcjax.commands import margin as command
+
+    raw, name, folder = _config(config if config is not None else {}, "margin")
+    raw.update(keys)
+    spec = command.parse_margin(raw, name=name, config_dir=folder)
+    with _precision(spec.config.dtype):
+        result = command.run_margin(spec, None, progress=progress)
+    return Result("margin", Record.of(result), lambda out: command.write_margin(result, out))
