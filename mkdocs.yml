@@ -20,6 +20,7 @@ nav:
       - vehicle files: vehicles.md
       - config vocabulary: config.md
   - Python API: api.md
+  - Examples: examples.md
   - Benchmarks: benchmarks.md
   - Bad input, faults and long runs: errors.md
   - Tests: testing.md
@@ -32,6 +33,9 @@ markdown_extensions:
   - toc:
       permalink: true
   - pymdownx.superfences
+  - pymdownx.snippets:
+      base_path: ["."]
+      check_paths: true
 plugins:
   - search
   - mkdocstrings:
