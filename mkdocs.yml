@@ -25,6 +25,7 @@ nav:
   - Bad input, faults and long runs: errors.md
   - Tests: testing.md
   - Limitations: limitations.md
+  - Glossary: glossary.md
   - Development notes:
       - replay: notes/replay.md
 markdown_extensions:
