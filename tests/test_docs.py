@@ -92,3 +92,25 @@ def test_the_package_tree_on_the_api_page_lists_every_module():
     modules = {str(p.relative_to(REPO / "dcjax")) for p in (REPO / "dcjax").rglob("*.py")
                if p.name != "__init__.py" or p.parent == REPO / "dcjax"}
     assert modules <= listed, sorted(modules - listed)
+
+
+def test_no_rendered_api_row_takes_another_field_for_its_type():
+    """Google-style docstrings give one name per row: "a, b: ..." would render with "b" as the
+    type of "a". Every Args/Attributes row of the objects on the API page names one field."""
+    import importlib
+
+    from griffe import Docstring
+
+    text = (REPO / "docs" / "api.md").read_text()
+    bad = []
+    for path in re.findall(r"^::: ([\w.]+)$", text, re.MULTILINE):
+        module, _, name = path.rpartition(".")
+        obj = getattr(importlib.import_module(module), name)
+        sections = Docstring(obj.__doc__ or "").parse("google")
+        for section in sections:
+            for item in section.value if isinstance(section.value, list) else []:
+                annotation = str(getattr(item, "annotation", "") or "")
+                if "," in getattr(item, "name", "") or (annotation.isidentifier()
+                                                         and annotation.islower()):
+                    bad.append(f"{path}: {item.name} ({annotation})")
+    assert not bad, bad

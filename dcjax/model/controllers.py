@@ -34,7 +34,8 @@ class Controller:
     """Gains, law switches and compensator estimates (a pytree of array leaves).
 
     Attributes:
-        kp, kv: position and velocity gains of (5.7)/(5.9), 1/s.
+        kp: position gain of (5.7)/(5.9), 1/s.
+        kv: velocity gain of (5.9), 1/s.
         ki: position integral gain of (5.18), 1/s³ (0 for (5.9)).
         kq: attitude gain K_q of (5.8)/(5.19), 1/s.
         k_omega: rate gain K_ω = K_Pω, N m s/rad, (3,).

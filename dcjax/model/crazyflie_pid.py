@@ -94,15 +94,28 @@ class CrazyfliePid:
     pitch, yaw for the attitude and rate PIDs.
 
     Attributes:
-        pos_kp, pos_ki, pos_kd: position PIDs, (m/s)/m etc., (3,).
-        vel_kp, vel_ki, vel_kd: velocity PIDs, deg per m/s (x, y) and output units per m/s (z).
+        pos_kp: position PIDs' proportional gains, (m/s)/m, (3,).
+        pos_ki: position PIDs' integral gains, (m/s)/(m·s), (3,).
+        pos_kd: position PIDs' derivative gains, (m/s)/(m/s), (3,).
+        vel_kp: velocity PIDs' proportional gains, deg per m/s (x, y) and output units per m/s
+            (z), (3,).
+        vel_ki: velocity PIDs' integral gains, likewise per m, (3,).
+        vel_kd: velocity PIDs' derivative gains, likewise per m/s², (3,).
         pos_ilimit: the position and velocity PIDs' integral limit (pid.h's default).
         vel_max: xVelMax, yVelMax, zVelMax, m/s (the cap is 1.1× these; z at least 0.5).
         rp_limit: rLimit, pLimit, deg.
-        thrust_base, thrust_min: counts.
-        pos_filter_hz, vel_filter_hz: the D-term low-pass cut-offs (xy, z), Hz (0: off).
-        att_kp, att_ki, att_kd, att_ilimit: attitude PIDs (deg/s per deg), (3,).
-        rate_kp, rate_ki, rate_kd, rate_ilimit: rate PIDs (counts per deg/s), (3,).
+        thrust_base: thrustBase, counts.
+        thrust_min: thrustMin, counts.
+        pos_filter_hz: the position PIDs' D-term low-pass cut-offs (xy, z), Hz (0: off).
+        vel_filter_hz: the velocity PIDs' D-term low-pass cut-offs (xy, z), Hz (0: off).
+        att_kp: attitude PIDs' proportional gains, deg/s per deg, (3,).
+        att_ki: attitude PIDs' integral gains, deg/s per deg·s, (3,).
+        att_kd: attitude PIDs' derivative gains, deg/s per deg/s, (3,).
+        att_ilimit: attitude PIDs' integral limits, deg·s, (3,).
+        rate_kp: rate PIDs' proportional gains, counts per deg/s, (3,).
+        rate_ki: rate PIDs' integral gains, counts per deg, (3,).
+        rate_kd: rate PIDs' derivative gains, counts per deg/s², (3,).
+        rate_ilimit: rate PIDs' integral limits, deg, (3,).
         battery_compensation: 1.0 on, 0.0 off.
         vbat: the battery voltage the loop flies at, V.
     """

@@ -169,15 +169,19 @@ class SetpointTrack:
 
     Attributes:
         times: s from the rollout's start, increasing, (N,).
-        pos: m, world, (N, 3); yaw: rad, (N,).
-        start_pos, start_vel: m and m/s at t = 0, (3,); start_quat: (w, x, y, z), (4,);
-        start_omega: body rates, rad/s, (3,).
+        pos: m, world, (N, 3).
+        yaw: rad, (N,).
+        start_pos: m at t = 0, world, (3,).
+        start_vel: m/s at t = 0, world, (3,).
+        start_quat: (w, x, y, z) at t = 0, (4,).
+        start_omega: body rates at t = 0, rad/s, (3,).
         stop: s, the flight's end: a rollout's tracking metrics count only t <= stop (a batch of
             flights of different lengths runs for the longest).
-        start_position_integral: the firmware position PIDs' integrals at t = 0 (m·s, body-yaw
-            frame, (3,)), as the logged flight held them: `crazyflie_pid` starts from them (its
+        start_position_integral: the firmware controller's position integrals at t = 0 (m·s,
+            (3,): body-yaw frame for `crazyflie_pid`, world for `crazyflie_mellinger`), as the
+            logged flight held them; the firmware controllers start from them (the PID's
             velocity integrators at the plant's hover); the chapter's controllers ignore them.
-        estimate_error: what `crazyflie_pid`'s position loop sees added to the position and
+        estimate_error: what a firmware controller's position loop sees added to the position and
             velocity at each sample (m, m/s, world, (N, 6)), held: the logged onboard
             estimate's error, so that the loop flies on the estimate the vehicle flew on (zeros:
             on the state itself); the chapter's controllers ignore it.

@@ -37,7 +37,9 @@ class Vehicle:
             away from its horizontal body velocity v_b (blade flapping, rotor drag), N m per m/s
             (0: the chapter's model; flown only with SimConfig.flapping, docs/model.md §1).
         name: preset name, static.
-        position_hz, attitude_hz, mixer_hz: loop rates, static (mixer_hz is also the rate loop).
+        position_hz: the position loop's rate, Hz, static.
+        attitude_hz: the attitude loop's rate, Hz, static.
+        mixer_hz: the mixer's (and the rate loop's) rate, Hz, static.
     """
 
     mass: jax.Array
