@@ -8,7 +8,6 @@ need nothing but the repository.
 import pathlib
 import re
 
-import pytest
 
 import dcjax
 from dcjax.commands.cli import main

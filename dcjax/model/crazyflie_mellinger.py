@@ -31,8 +31,7 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
-from dcjax.errors import DcjaxError
-from dcjax.model.crazyflie_pid import DEG, firmware_rates
+from dcjax.model.crazyflie_pid import DEG, firmware_defaults, firmware_rates
 from dcjax.model.flatness import desired_rotation
 from dcjax.model.pwm import DEFAULT_VBAT_REF
 from dcjax.model.rotation import body_z_axis, matmul_tn, normalize, quat_to_rotation
@@ -124,13 +123,9 @@ FIRMWARE_DEFAULTS = {
 
 
 def crazyflie_mellinger(dtype=jnp.float32, **overrides) -> CrazyflieMellinger:
-    """The firmware's defaults, with fields replaced by `overrides` (field names)."""
-    unknown = sorted(set(overrides) - set(FIRMWARE_DEFAULTS))
-    if unknown:
-        raise DcjaxError(f"crazyflie_mellinger has no field(s) {unknown}; fields: "
-                         f"{sorted(FIRMWARE_DEFAULTS)}")
-    values = {**FIRMWARE_DEFAULTS, **overrides}
-    return CrazyflieMellinger(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
+    """The firmware's defaults (`FIRMWARE_DEFAULTS`, docs/model.md §4c), with fields replaced by
+    `overrides` (field names: `kp_xy=0.5`; by firmware names, `dcjax.with_parameters`)."""
+    return firmware_defaults(CrazyflieMellinger, FIRMWARE_DEFAULTS, dtype, overrides)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -168,12 +168,17 @@ FIRMWARE_DEFAULTS = {
 
 def crazyflie_pid(dtype=jnp.float32, **overrides) -> CrazyfliePid:
     """The firmware's defaults, with fields replaced by `overrides` (field names)."""
-    unknown = sorted(set(overrides) - set(FIRMWARE_DEFAULTS))
+    return firmware_defaults(CrazyfliePid, FIRMWARE_DEFAULTS, dtype, overrides)
+
+
+def firmware_defaults(cls, defaults: dict, dtype, overrides: dict):
+    """A firmware controller `cls` at its `defaults`, fields replaced by `overrides` (an
+    unknown field is refused, naming the fields)."""
+    unknown = sorted(set(overrides) - set(defaults))
     if unknown:
-        raise DcjaxError(f"crazyflie_pid has no field(s) {unknown}; fields: "
-                         f"{sorted(FIRMWARE_DEFAULTS)}")
-    values = {**FIRMWARE_DEFAULTS, **overrides}
-    return CrazyfliePid(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
+        raise DcjaxError(f"{cls.name} has no field(s) {unknown}; fields: {sorted(defaults)}")
+    values = {**defaults, **overrides}
+    return cls(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
 
 
 def with_parameters(ctrl, params: dict):
