@@ -16,6 +16,7 @@ import json
 import os
 import statistics
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -334,6 +335,11 @@ def run_bench(quick: bool = False, out_file: str = "results/bench.json", progres
                          f"{float(np.asarray(vehicle.flapping_moment)):g} N m per m/s: bench a "
                          f"copy with flapping_moment = 0")
     writable_file(out_file, "bench output")
+    missing = runner.missing_compiler_options(runner.devices_of())
+    if missing:
+        warnings.warn(f"this jaxlib's CPU compiler lacks {', '.join(missing)}: the programs "
+                      f"compile with XLA's defaults, and the rates below are theirs "
+                      f"(docs/benchmarks.md measured them with the options)", stacklevel=2)
     config = SimConfig(duration=DURATION)
     t_start = time.perf_counter()
     records = []

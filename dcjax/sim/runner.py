@@ -162,6 +162,15 @@ def compiler_options(devices) -> dict | None:
     return options or None
 
 
+def missing_compiler_options(devices) -> list[str]:
+    """The faster-code-generation options (`EMITTERS_OFF`, `YNN_OFF`) this jaxlib's CPU
+    compiler does not know: programs then compile with XLA's defaults (a newer jaxlib removed
+    the fusion-emitter switch), slower but the same rollouts."""
+    if any(d.platform != "cpu" for d in devices):
+        return []
+    return [k for k, v in {**EMITTERS_OFF, **YNN_OFF}.items() if not _accepts(((k, v),))]
+
+
 def jit(fn, **kwargs):
     """`jax.jit(fn, **kwargs)` with the `compiler_options` of the default device. It asks JAX
     for the devices, so call it once JAX is configured (never at import)."""

@@ -83,3 +83,22 @@ def test_one_summary_counts_diverged_and_keeps_them_out():
     assert "excluded_from_stats" not in s
     assert dataclasses.fields(dcjax.Metrics)[2].name == "diverged"
 
+
+
+def test_a_jaxlib_without_the_faster_codegen_options_compiles_with_its_defaults(monkeypatch):
+    """As a newer jaxlib that removed the fusion-emitter switch: no option is passed, programs
+    still compile and fly, and bench's check names what is missing."""
+    import dcjax
+    from dcjax.sim import runner as module
+
+    monkeypatch.setattr(module, "_accepts", lambda options: False)
+    devices = module.devices_of()
+    assert module.compiler_options(devices) is None
+    assert module.missing_compiler_options(devices) == [*module.EMITTERS_OFF, *module.YNN_OFF]
+    program = module.jit(lambda x: x * 2.0)
+    assert float(program(1.5)) == 3.0
+    veh = dcjax.crazyflie()
+    m = module.run_batch(dcjax.stack([veh]), dcjax.stack([dcjax.comb_dc(veh)]),
+                         dcjax.stack([dcjax.hover()]), dcjax.SimConfig(duration=0.02),
+                         pad_to=3)
+    assert np.isfinite(m.rmse).all()
