@@ -28,6 +28,7 @@ nav:
   - Glossary: glossary.md
   - Development notes:
       - replay: notes/replay.md
+      - benchmarks: notes/benchmarks.md
 markdown_extensions:
   - tables
   - admonition
