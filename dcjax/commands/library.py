@@ -1,5 +1,5 @@
-"""The commands as Python functions: `dcjax.replay`, `dcjax.identify`, `dcjax.tune` and
-`dcjax.margin` take the same vocabulary as their TOML configs (a path, or a dict whose relative
+"""The commands as Python functions: `dcjax.reproduce`, `dcjax.sweep`, `dcjax.replay`,
+`dcjax.identify`, `dcjax.tune` and `dcjax.margin` take the same vocabulary as their TOML configs (a path, or a dict whose relative
 paths count from the current folder), return the outputs' data, and write nothing unless asked
 (`result.write(out_dir)`); no progress is shown unless asked.
 
@@ -11,8 +11,11 @@ for float64, so a float64 request is a float64 run whatever JAX's global mode.
 from __future__ import annotations
 
 import contextlib
+import csv
 import dataclasses
 import os
+import shutil
+import tempfile
 
 import jax
 
@@ -142,3 +145,71 @@ def margin(config=None, *, progress: bool = False, **keys) -> Result:
     with _precision(spec.config.dtype):
         result = command.run_margin(spec, None, progress=progress)
     return Result("margin", Record.of(result), lambda out: command.write_margin(result, out))
+
+
+def reproduce(*, duration: float = 10.0, delay_scales=(1, 2, 3, 4, 5, 6), vehicles=None,
+              delay_read: str = "exact", progress: bool = False) -> Result:
+    """The chapter's experiment (docs/reproduce.md): 5 controllers × the vehicles (default the
+    two presets; `{label: Vehicle}` for others) × 2 paths, and the delay-scale study. Returns
+    a `Result`: `.records` (nominal), `.delay_scale`, `.claims` (verdicts, presets only) and
+    `.table` (Markdown); `.write(out_dir)` writes the command's files and figures."""
+    from dcjax.commands import reproduce as command
+    from dcjax.sim.clock import SimConfig
+
+    config = SimConfig(duration=duration, delay_read=delay_read)
+    run, records, scaled, claims, traces = command.reproduction(
+        config, tuple(delay_scales), progress, vehicles)
+    data = {**run, "records": records, "delay_scale": scaled, "claims": claims,
+            "table": command.results_table(records, claims, scaled)}
+    return Result("reproduce", Record.of(data), lambda out: command.write_reproduction(
+        out, run, records, scaled, claims, traces))
+
+
+def sweep(config, *, progress: bool = False, chunk_size: int | None = None,
+          max_memory_gb: float | None = None) -> Result:
+    """A parameter sweep (docs/sweep.md), in its config's dtype. Returns a `Result`: `.rows`
+    (one record per rollout, as results.csv has them: its axes, rmse_m, diverged, ...) and
+    `.meta` (the summary, timings, provenance); `.write(out_dir)` writes results.csv,
+    meta.json and the plots. The sweep runs in a scratch folder (its chunks are how it
+    resumes), removed once its rows are read."""
+    from dcjax.commands import sweep as command
+    from dcjax.commands.sizing import DEFAULT_MAX_MEMORY_GB
+
+    raw, name, folder = _config(config, "sweep")
+    spec = command.parse_sweep(raw, name=name, config_dir=folder,
+                               max_memory_gb=max_memory_gb or DEFAULT_MAX_MEMORY_GB)
+    scratch = tempfile.mkdtemp(prefix=f"dcjax-sweep-{name}-")
+    try:
+        with _precision(spec.config.dtype):
+            meta = command.run_sweep(spec, scratch, progress=progress, chunk_size=chunk_size)
+        with open(os.path.join(scratch, "results.csv"), newline="") as f:
+            rows = [{k: _number(v) for k, v in row.items()} for row in csv.DictReader(f)]
+        files = {n: open(os.path.join(scratch, n), "rb").read() for n in os.listdir(scratch)
+                 if os.path.isfile(os.path.join(scratch, n))}
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+    def write(out_dir):
+        from dcjax.commands.outputs import replaced_folder
+
+        with replaced_folder(out_dir) as stage:
+            for n, content in files.items():
+                with open(os.path.join(stage, n), "wb") as f:
+                    f.write(content)
+
+    return Result("sweep", Record.of({"rows": rows, "meta": meta}), write)
+
+
+def _number(text: str):
+    """A results.csv cell as a number where it is one (true/false as booleans, empty as None)."""
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    if text == "":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        try:
+            return float(text)
+        except ValueError:
+            return text

@@ -257,6 +257,14 @@ def _vehicles_in(records):
 
 
 def write_table(records, claims, path, scaled=None):
+    """table.md (`results_table`), written atomically; returns its text."""
+    text = results_table(records, claims, scaled)
+    atomic_write(path, text + "\n")
+    return text
+
+
+def results_table(records, claims, scaled=None) -> str:
+    """The Table 5.3 analogue, the verdicts on the claims and the delay-scale table, Markdown."""
     names = _vehicles_in(records)
     lines = ["# Table 5.3 analogue: position tracking RMSE (cm), max error in parentheses", "",
              "| Controller | " + " | ".join(f"{label_of(v)} {p}" for v in names
@@ -295,7 +303,6 @@ def write_table(records, claims, path, scaled=None):
                     lines.append(f"| {label_of(v)} | {p} | {CONTROLLER_LABELS[c]} | "
                                  + " | ".join(cells) + " |")
     lines += ["", EXPLANATIONS]
-    atomic_write(path, "\n".join(lines) + "\n")
     return "\n".join(lines)
 
 
@@ -351,12 +358,25 @@ def reproduce(out_dir="results/reproduce", config: SimConfig = SimConfig(),
     `vehicles` ({label: Vehicle}, default the two presets) flies other airframes through the
     same experiment; the chapter's claims are judged only for the two presets.
     """
+    say = Progress(progress).say
+    writable_folder(out_dir)
+    t0 = time.perf_counter()
+    run, records, scaled, claims, traces = reproduction(config, delay_scales, progress,
+                                                        vehicles, max_memory_gb)
+    table = write_reproduction(out_dir, run, records, scaled, claims, traces)
+    say(f"done in {time.perf_counter() - t0:.1f} s; wrote {out_dir}/")
+    return records, claims, table
+
+
+def reproduction(config: SimConfig = SimConfig(), delay_scales=DEFAULT_DELAY_SCALES,
+                 progress: bool = True, vehicles=None,
+                 max_memory_gb: float = DEFAULT_MAX_MEMORY_GB):
+    """The experiment, writing nothing: (provenance block, nominal records, delay-scaled
+    records, verdicts on the claims, the nominal traces by (vehicle, path, controller))."""
     vehicles = vehicles or preset_vehicles()
     check_size("the reproduction", reproduce_size(config, len(vehicles), len(delay_scales)),
                max_memory_gb)
     say = Progress(progress).say
-    writable_folder(out_dir)
-    t0 = time.perf_counter()
     say(f"nominal experiment (5 controllers × {len(vehicles)} vehicles × 2 paths):")
     records, traces = run_nominal(config, progress, vehicles)
     say(f"delay-scale study (×{', ×'.join(f'{s:g}' for s in delay_scales)}):")
@@ -366,6 +386,12 @@ def reproduce(out_dir="results/reproduce", config: SimConfig = SimConfig(),
     claims = evaluate_claims(records, scaled) if presets else []
     run = {"provenance": provenance({"vehicles": list(vehicles), "delay_scales": list(delay_scales),
                                      "sim_config": dataclasses.asdict(config)}, "reproduce")}
+    return run, records, scaled, claims, traces
+
+
+def write_reproduction(out_dir: str, run, records, scaled, claims, traces) -> str:
+    """results.json, delay_scale.json, claims.json, table.md and the two figures, replacing
+    out_dir whole; returns the table."""
     with replaced_folder(out_dir) as stage:
         for name, data in (("results.json", records), ("delay_scale.json", scaled),
                            ("claims.json", claims)):
@@ -374,5 +400,4 @@ def reproduce(out_dir="results/reproduce", config: SimConfig = SimConfig(),
         table = write_table(records, claims, os.path.join(stage, "table.md"), scaled)
         for p, name in (("circle", "fig_circle.png"), ("figure8", "fig_figure8.png")):
             plot_paths(traces, p, os.path.join(stage, name))
-    say(f"done in {time.perf_counter() - t0:.1f} s; wrote {out_dir}/")
-    return records, claims, table
+    return table

@@ -1,0 +1,36 @@
+"""The commands as Python functions: the config's vocabulary in, data out, nothing written until
+`write`, and the files `write` makes are the command's."""
+
+import json
+import os
+
+import pytest
+
+import dcjax
+
+
+def test_sweep_returns_its_rows_and_writes_only_when_asked(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    config = {"name": "tiny", "vehicles": ["crazyflie"], "controllers": ["comb_dc"],
+              "trajectories": ["figure8"], "duration": 0.5,
+              "grid": {"mixer_delay": [0.002, 0.006]}}
+    result = dcjax.sweep(config)
+    assert [r.plant_mixer_delay for r in result.rows] == pytest.approx([0.002, 0.006])
+    assert all(isinstance(r.rmse_m, float) and r.diverged is False for r in result.rows)
+    assert result.meta["rollouts"] == 2 and os.listdir(tmp_path) == []
+    result.write("out")
+    assert {"results.csv", "meta.json"} <= set(os.listdir(tmp_path / "out"))
+    assert json.loads((tmp_path / "out" / "meta.json").read_text())["rollouts"] == 2
+
+
+def test_margin_returns_records_and_a_bad_config_is_one_error(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    result = dcjax.margin(vehicles=["crazyflie"], controllers=["comb_dc"],
+                          trajectories=["figure8"], margins=["mixer_delay"], duration=1.0)
+    (record,) = result.records
+    assert record.margin == "mixer_delay" and record.value > record.nominal_value
+    assert os.listdir(tmp_path) == []
+    with pytest.raises(dcjax.DcjaxError, match="did you mean 'controllers'"):
+        dcjax.margin(controlers=["comb_dc"])
+    with pytest.raises(dcjax.DcjaxError, match="must be a TOML file's path or a dict"):
+        dcjax.sweep(3)
