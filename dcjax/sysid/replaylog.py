@@ -43,7 +43,7 @@ Z_BAND_TOL_M = 0.05
 BRIDGE_S = 1.0               # pauses shorter than this do not end the segment
 MIN_SEGMENT_S = 2.0
 ESTIMATE_LIMIT_M = 1.0       # onboard estimate and Vicon further apart than this: excluded
-AIRBORNE_M = 0.2             # above the first row's height: the vehicle flies
+AIRBORNE_M = 0.2             # above its height with the motors off: the vehicle flies
 # Which controller flew a log: the PID cascade updates its `controller` log group (roll, pitch,
 # yaw, cmd_thrust) at every tick; under any other controller the group stays at its last value
 # from before take-off. Changing on fewer than this share of the rows in flight: frozen.
@@ -249,9 +249,13 @@ def load_replay_flight(path: str, fmt: str = "nanobench", start: float | None = 
                             history=history, excluded=excluded)
 
     everything = slice(0, len(t))
-    if not np.any(on & (pos[:, 2] > pos[0, 2] + AIRBORNE_M)):
+    # the ground: Vicon's height while the motors are off (a log that starts in flight has no
+    # such row, and flies)
+    off = ~np.all(motors > 0, axis=1)
+    ground = np.min(pos[off, 2]) if np.any(off) else -np.inf
+    if not np.any(on & (pos[:, 2] > ground + AIRBORNE_M)):
         return result(everything, f"the vehicle never leaves the ground (Vicon z never "
-                                  f"{AIRBORNE_M:g} m above its first row with the motors on"
+                                  f"{AIRBORNE_M:g} m above its height with the motors off"
                       + (f" before the onboard dropout at {dropout:.2f} s" if dropout else "")
                       + ")")
     if start is not None or stop is not None:
