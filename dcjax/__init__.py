@@ -41,9 +41,9 @@ __version__ = "0.6.0"   # CHANGELOG.md names each release
 
 __all__ = [
     "CONTROLLER_LABELS", "CONTROLLER_NAMES", "Controller", "batch_summary", "DcjaxError",
-    "GainSet", "Metrics", "SimConfig", "Trace", "Trajectory", "Vehicle", "casc_pid", "check_delays", "circle",
-    "comb_dc", "controller", "crazyflie", "CrazyflieMellinger", "crazyflie_mellinger", "CrazyfliePid",
-    "crazyflie_pid", "diff_flat", "figure_eight", "hover", "intel_aero",
+    "GainSet", "Metrics", "SimConfig", "Trace", "Trajectory", "Vehicle", "casc_pid",
+    "check_delays", "circle", "comb_dc", "controller", "crazyflie", "CrazyflieMellinger",
+    "crazyflie_mellinger", "CrazyfliePid", "crazyflie_pid", "diff_flat", "figure_eight", "hover", "intel_aero",
     "lead_times", "load_vehicle", "make_trajectory", "make_vehicle", "mixer_dc", "pos_dc",
     "rollout", "rollout_batch", "rollout_trace", "simulate", "simulate_trace", "stack",
     "vehicle_toml", "with_parameters", "replay", "identify", "tune", "margin", "reproduce", "sweep",

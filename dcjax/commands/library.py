@@ -1,7 +1,8 @@
 """The commands as Python functions: `dcjax.reproduce`, `dcjax.sweep`, `dcjax.replay`,
-`dcjax.identify`, `dcjax.tune` and `dcjax.margin` take the same vocabulary as their TOML configs (a path, or a dict whose relative
-paths count from the current folder), return the outputs' data, and write nothing unless asked
-(`result.write(out_dir)`); no progress is shown unless asked.
+`dcjax.identify`, `dcjax.tune` and `dcjax.margin` take the same vocabulary as their TOML
+configs (a path, or a dict whose relative paths count from the current folder), return the
+outputs' data, and write nothing unless asked (`result.write(out_dir)`); no progress is shown
+unless asked.
 
 Precision is the config's: replay and identification run in float64, a tune or a margin search
 in the dtype its config names. Each function runs inside `jax.enable_x64` when its config asks

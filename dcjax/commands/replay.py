@@ -574,14 +574,15 @@ def whatif_table(records: list[dict], axes: dict) -> str:
 
 
 def plants_table(summary: dict) -> str:
+    """Per plant and controller, how many flights meet each agreement check and all four."""
     lines = ["| rank | plant | controller | flights | ratio | lag | replay error | z offset | "
-             "all four | median replay error / measured |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "all four | median replay error / measured |", "|---" * 10 + "|"]
     for label, p in sorted(summary.items(), key=lambda kv: kv[1]["rank"]):
         share = p["median_replay_error_share"]
         for controller, c in p["controllers"].items():
-            lines.append(f"| {p['rank']} | {label} | {controller} | {c['flights']} | {c['ratio']} | "
-                         f"{c['lag']} | {c['replay_error']} | {c['z_offset']} | {c['agrees']} | "
-                         + ("—" if share is None else f"{share:.3f}") + " |")
+            lines.append(f"| {p['rank']} | {label} | {controller} | {c['flights']} | "
+                         f"{c['ratio']} | {c['lag']} | {c['replay_error']} | {c['z_offset']} | "
+                         f"{c['agrees']} | " + ("—" if share is None else f"{share:.3f}") + " |")
     return "\n".join(lines) + "\n"
 
 

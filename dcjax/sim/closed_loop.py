@@ -346,7 +346,8 @@ class MellingerLaw:
     def position(vehicle, ctrl, traj, t, body, state, dt_pos):
         ref = evaluate(traj, t)
         pos, vel = observed_position_velocity(traj, t, body)
-        return jnp.concatenate([ref.pos, ref.vel, ref.acc, pos, vel, (ref.yaw * DEG)[None]]), state
+        packet = jnp.concatenate([ref.pos, ref.vel, ref.acc, pos, vel, (ref.yaw * DEG)[None]])
+        return packet, state
 
     @staticmethod
     def attitude(ctrl, packet, body, state, dt_att):
