@@ -8,21 +8,24 @@ import sys
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def test_getting_started_runs_and_its_gradient_matches_finite_differences(tmp_path):
-    env = {**os.environ, "DCJAX_EXAMPLES_OUT": str(tmp_path)}
-    out = subprocess.run([sys.executable, os.path.join(REPO, "examples", "getting_started.py")],
+def run_example(name: str, out_dir) -> str:
+    """Run examples/<name> with its outputs in out_dir; its standard output."""
+    env = {**os.environ, "DCJAX_EXAMPLES_OUT": str(out_dir)}
+    out = subprocess.run([sys.executable, os.path.join(REPO, "examples", name)],
                          capture_output=True, text=True, cwd=REPO, env=env, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "(autodiff)" in out.stdout and "Δ_η =   30 ms" in out.stdout, out.stdout
+    return out.stdout
+
+
+def test_getting_started_runs_and_its_gradient_matches_finite_differences(tmp_path):
+    stdout = run_example("getting_started.py", tmp_path)
+    assert "(autodiff)" in stdout and "Δ_η =   30 ms" in stdout, stdout
     assert (tmp_path / "getting_started.png").stat().st_size > 0
 
 
 def test_replay_a_flight_replays_the_shipped_excerpt_and_writes_its_plot(tmp_path):
-    env = {**os.environ, "DCJAX_EXAMPLES_OUT": str(tmp_path)}
-    out = subprocess.run([sys.executable, os.path.join(REPO, "examples", "replay_a_flight.py")],
-                         capture_output=True, text=True, cwd=REPO, env=env, timeout=600)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert "flown by crazyflie_pid" in out.stdout and "ratio" in out.stdout, out.stdout
+    stdout = run_example("replay_a_flight.py", tmp_path)
+    assert "flown by crazyflie_pid" in stdout and "ratio" in stdout, stdout
     written = tmp_path / "replay_a_flight"
     assert (written / "replay.json").exists()
     assert (written / "nanobench_B3_figure8_fast_rep1_excerpt.png").stat().st_size > 0
