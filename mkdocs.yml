@@ -29,6 +29,7 @@ nav:
   - Development notes:
       - replay: notes/replay.md
       - benchmarks: notes/benchmarks.md
+      - identify: notes/identify.md
 markdown_extensions:
   - tables
   - admonition
