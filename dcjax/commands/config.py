@@ -269,7 +269,10 @@ def parse_sim_config(raw: dict, **defaults) -> SimConfig:
 
 
 def parse_name(raw: dict, default: str) -> str:
-    """A config's `name` (the output folder's): a non-empty string of a folder name."""
+    """A config's `name` (the output folder's): a non-empty string of a folder name; its
+    `description`, if any, a string."""
+    if not isinstance(raw.get("description", ""), str):
+        raise DcjaxError(f"description must be a string, got {show(raw['description'])}")
     name = raw.get("name", default)
     if not isinstance(name, str) or not name.strip() or "/" in name or name in (".", ".."):
         raise DcjaxError(f"name must be a non-empty string without '/' (it names the output "

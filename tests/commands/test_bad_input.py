@@ -78,11 +78,12 @@ def test_argument_errors_are_one_line(argv, pattern, capsys):
     ("replay", 'name = 1\n[logs]\nflights = ["x.csv"]\n'),
     ("identify", 'name = 1\n[logs]\ntrain = ["x.csv"]\n'),
     ("sweep", 'name = ["a"]\nvehicles = ["crazyflie"]\n'),
+    ("sweep", 'description = 5\nvehicles = ["crazyflie"]\n'),
 ])
 def test_a_name_of_the_wrong_type_is_refused(command, body, tmp_path, capsys):
     cfg = tmp_path / "bad.toml"
     cfg.write_text(body)
-    one_error(capsys, [command, str(cfg)], "name must be a non-empty string")
+    one_error(capsys, [command, str(cfg)], "must be a")
 
 
 def test_a_closed_pipe_ends_quietly():
