@@ -198,6 +198,17 @@ def onboard_dropout(t, streams: dict) -> float | None:
     return None if first is None else float(first)
 
 
+def csv_dropout(path, header, body, t, gyro, acc, motors) -> float | None:
+    """`onboard_dropout` of a CSV log (t: s from its first row): its IMU (gyro and acc, (N, 3)
+    each) and motors (N, 4), and the NanoBench estimate and attitude where the header has
+    them."""
+    streams = {"imu": np.concatenate([gyro, acc], axis=1), "motors": motors}
+    for name, cols in NANOBENCH_ONBOARD.items():
+        if all(c in header for c in cols):
+            streams[name] = np.stack([_column(path, header, body, c) for c in cols], axis=-1)
+    return onboard_dropout(t, streams)
+
+
 def _kept_rows(path, t, start, stop):
     """Rows with start <= t - t[0] <= stop (all rows when both are None)."""
     keep = np.ones(t.shape, bool)
@@ -250,10 +261,8 @@ def load_log(path: str, fmt: str = "nanobench", columns: dict | None = None,
     data = {key: np.stack([_column(path, header, body, c) for c in cols], axis=-1)
             for key, cols in wanted.items()}
     keep = _kept_rows(path, data["t"][:, 0], start, stop)
-    dropout = onboard_dropout(data["t"][:, 0] - data["t"][0, 0], {
-        "imu": np.concatenate([data["gyro"], data["acc"]], axis=1), "motors": data["motors"],
-        **{name: np.stack([_column(path, header, body, c) for c in cols], axis=-1)
-           for name, cols in NANOBENCH_ONBOARD.items() if all(c in header for c in cols)}})
+    dropout = csv_dropout(path, header, body, data["t"][:, 0] - data["t"][0, 0], data["gyro"],
+                          data["acc"], data["motors"])
     if dropout is not None:
         keep &= data["t"][:, 0] - data["t"][0, 0] < dropout
         if keep.sum() < 2:

@@ -178,8 +178,8 @@ def identify_use(fmt: str, channels) -> tuple:
 def flight_notes(path: str, header: list, body: list) -> tuple:
     """Sentences on a NanoBench flight (its CSV header and rows): the firmware controller its
     log shows (`replaylog.logged_controller`) and where its onboard streams drop out
-    (`flightlog.onboard_dropout`), from the columns it has."""
-    from dcjax.sysid.flightlog import NANOBENCH_ONBOARD, _column, onboard_dropout
+    (`flightlog.csv_dropout`), from the columns it has."""
+    from dcjax.sysid.flightlog import _column, csv_dropout
     from dcjax.sysid.replaylog import COMMANDS, CONTROLLER_WORDS, logged_controller
 
     if "t" not in header or len(body) < 3:
@@ -187,10 +187,9 @@ def flight_notes(path: str, header: list, body: list) -> tuple:
     col = lambda names: np.stack([_column(path, header, body, c) for c in names], -1)  # noqa: E731
     t = _column(path, header, body, "t")
     t = t - t[0]
-    streams = {name: col(cols) for name, cols in {
-        "imu": NANOBENCH["gyro"] + NANOBENCH["acc"], "motors": NANOBENCH["motors"],
-        **NANOBENCH_ONBOARD}.items() if all(c in header for c in cols)}
-    dropout = onboard_dropout(t, streams)
+    imu_and_motors = ("gyro", "acc", "motors")
+    dropout = (csv_dropout(path, header, body, t, *(col(NANOBENCH[k]) for k in imu_and_motors))
+               if all(c in header for k in imu_and_motors for c in NANOBENCH[k]) else None)
     out = []
     if dropout is not None:
         out.append(f"its onboard streams drop out at {dropout:.2f} s (from there on they lie on a "

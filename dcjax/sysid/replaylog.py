@@ -16,12 +16,11 @@ import numpy as np
 from dcjax.errors import DcjaxError
 from dcjax.sysid.flightlog import (
     NANOBENCH,
-    NANOBENCH_ONBOARD,
     _column,
     _read_csv,
     _rows,
+    csv_dropout,
     load_log,
-    onboard_dropout,
 )
 
 # NanoBench columns replay reads beyond the FlightLog's (firmware log names in the comments)
@@ -228,10 +227,8 @@ def load_replay_flight(path: str, fmt: str = "nanobench", start: float | None = 
     setpoint, velocity, commands = col(SETPOINT), col(VELOCITY), col(COMMANDS)
     estimate, estimate_vel = col(ESTIMATE), col(ESTIMATE_VELOCITY)
     yaw = np.radians(_column(path, header, body, SETPOINT_YAW))
-    dropout = onboard_dropout(t, {
-        "imu": col(NANOBENCH["gyro"] + NANOBENCH["acc"]), "motors": motors,
-        **{name: col(cols) for name, cols in NANOBENCH_ONBOARD.items()
-           if all(c in header for c in cols)}})
+    dropout = csv_dropout(path, header, body, t, col(NANOBENCH["gyro"]),
+                          col(NANOBENCH["acc"]), motors)
     usable = t < dropout if dropout is not None else np.ones(t.shape, bool)
     on = np.all(motors > 0, axis=1) & usable
     shown = logged_controller(commands, on)
