@@ -31,7 +31,13 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
-from dcjax.model.crazyflie_pid import DEG, firmware_defaults, firmware_rates
+from dcjax.model.crazyflie_pid import (
+    DEG,
+    LEAD_DEFAULTS,
+    LEAD_PARAMETERS,
+    firmware_defaults,
+    firmware_rates,
+)
 from dcjax.model.flatness import desired_rotation
 from dcjax.model.pwm import DEFAULT_VBAT_REF
 from dcjax.model.rotation import body_z_axis, matmul_tn, normalize, quat_to_rotation
@@ -48,7 +54,7 @@ PARAMETERS: dict[str, tuple[str, None]] = {
         "kd_omega_rp")}
 PARAMETERS.update({"ctrlMel.massThrust": ("mass_thrust", None),
                    "battery_compensation": ("battery_compensation", None),
-                   "vbat": ("vbat", None)})
+                   "vbat": ("vbat", None), **LEAD_PARAMETERS})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +84,9 @@ class CrazyflieMellinger:
         kd_omega_rp: gain on the rate error's change, counts per rad/s² (roll, pitch).
         battery_compensation: the power distribution's battery compensation, 1.0 on, 0.0 off.
         vbat: the battery voltage the loop flies at, V.
+        position_lead: the position lead τ_f, s (0: off; `dcjax.model.firmware_leads`).
+        mixer_lead: the mixer lead τ_η, s (0: off).
+        mixer_lead_tau: the time constant of the mixer lead's rate low-pass, s.
     """
 
     name: ClassVar[str] = "crazyflie_mellinger"
@@ -104,6 +113,9 @@ class CrazyflieMellinger:
     kd_omega_rp: jax.Array
     battery_compensation: jax.Array
     vbat: jax.Array
+    position_lead: jax.Array
+    mixer_lead: jax.Array
+    mixer_lead_tau: jax.Array
 
 
 jax.tree_util.register_dataclass(
@@ -119,6 +131,7 @@ FIRMWARE_DEFAULTS = {
     "kR_z": 60000.0, "kw_z": 12000.0, "ki_m_z": 500.0, "i_range_m_z": 1500.0,
     "kd_omega_rp": 200.0,
     "battery_compensation": 1.0, "vbat": DEFAULT_VBAT_REF,
+    **LEAD_DEFAULTS,
 }
 
 

@@ -63,6 +63,12 @@ ROTOR_OF_MOTOR = (3, 2, 1, 0)  # index of each dcjax rotor's motor in (M1, M2, M
 # shows them) or, for compile-time constants, its macro names; each maps to (field, axis).
 _AXES3 = ("x", "y", "z")
 _RPY = ("roll", "pitch", "yaw")
+# The compensation stages (`dcjax.model.firmware_leads`), not in the stock firmware: the names
+# a firmware change would give them (a parameter group delayComp), their fields and defaults.
+LEAD_PARAMETERS = {"delayComp.posLead": ("position_lead", None),
+                   "delayComp.mixLead": ("mixer_lead", None),
+                   "delayComp.mixRateTau": ("mixer_lead_tau", None)}
+LEAD_DEFAULTS = {"position_lead": 0.0, "mixer_lead": 0.0, "mixer_lead_tau": 0.005}
 PARAMETERS: dict[str, tuple[str, int | None]] = {}
 for _i, _a in enumerate(_AXES3):
     for _k in ("Kp", "Ki", "Kd"):
@@ -83,6 +89,7 @@ PARAMETERS.update({
     "PID_VEL_XY_FILT_CUTOFF": ("vel_filter_hz", 0), "PID_VEL_Z_FILT_CUTOFF": ("vel_filter_hz", 1),
     "battery_compensation": ("battery_compensation", None),
     "vbat": ("vbat", None),
+    **LEAD_PARAMETERS,
 })
 del _i, _a, _k
 
@@ -118,6 +125,9 @@ class CrazyfliePid:
         rate_ilimit: rate PIDs' integral limits, deg, (3,).
         battery_compensation: 1.0 on, 0.0 off.
         vbat: the battery voltage the loop flies at, V.
+        position_lead: the position lead τ_f, s (0: off; `dcjax.model.firmware_leads`).
+        mixer_lead: the mixer lead τ_η, s (0: off).
+        mixer_lead_tau: the time constant of the mixer lead's rate low-pass, s.
     """
 
     name: ClassVar[str] = "crazyflie_pid"
@@ -146,6 +156,9 @@ class CrazyfliePid:
     rate_ilimit: jax.Array
     battery_compensation: jax.Array
     vbat: jax.Array
+    position_lead: jax.Array
+    mixer_lead: jax.Array
+    mixer_lead_tau: jax.Array
 
 
 jax.tree_util.register_dataclass(
@@ -163,6 +176,7 @@ FIRMWARE_DEFAULTS = {
     "rate_kp": [250.0, 250.0, 120.0], "rate_ki": [500.0, 500.0, 16.7], "rate_kd": [2.5, 2.5, 0.0],
     "rate_ilimit": [33.3, 33.3, 166.7],
     "battery_compensation": 1.0, "vbat": DEFAULT_VBAT_REF,
+    **LEAD_DEFAULTS,
 }
 
 

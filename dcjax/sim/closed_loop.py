@@ -25,11 +25,14 @@ from dcjax.model.crazyflie_pid import (
     DEG,
     CrazyfliePid,
     attitude_rates,
+    battery_compensated,
     euler_degrees,
     hover_counts,
     initial_position_state,
+    legacy_mix,
     pid_zero,
     position_velocity,
+    power_cap,
     power_distribution,
     pwm_rotor_thrusts,
     rate_torques,
@@ -42,6 +45,7 @@ from dcjax.model.delay import (
     split_delay,
 )
 from dcjax.model.dynamics import INTEGRATORS, RigidBodyState
+from dcjax.model.firmware_leads import led_counts, led_measurement, steady_mixer_lead
 from dcjax.model.flatness import flat_outputs
 from dcjax.model.mixer import MixerState, mix
 from dcjax.model.motors import switch_decays, switched_motor_response
@@ -303,6 +307,22 @@ def observed_position_velocity(traj, t, body: RigidBodyState):
     return body.pos + error[:3], body.vel + error[3:]
 
 
+def led_observation(ctrl, traj, t, body: RigidBodyState, prev_vel, dt_pos):
+    """What a firmware position loop reads: the observed position and velocity, predicted
+    forward by its position lead (`firmware_leads.led_measurement`; unchanged at 0)."""
+    pos, vel = observed_position_velocity(traj, t, body)
+    return led_measurement(pos, vel, prev_vel, ctrl.position_lead, dt_pos)
+
+
+def firmware_motors(vehicle, ctrl, thrust, torques, lead_state, consts, dt_mix):
+    """The firmware's power distribution with its mixer lead on the thrust requests
+    (`firmware_leads.led_counts`; unchanged at 0) and the plant's rotor thrusts of the PWM."""
+    counts, lead_state = led_counts(legacy_mix(thrust, torques), lead_state, ctrl.mixer_lead,
+                                    ctrl.mixer_lead_tau, dt_mix)
+    pwm = power_cap(battery_compensated(ctrl, counts))
+    return jnp.clip(pwm_rotor_thrusts(vehicle, ctrl, pwm), 0.0, consts.eta_max), lead_state
+
+
 class FirmwareLaw:
     """The Crazyflie firmware's PID cascade (`dcjax.model.crazyflie_pid`).
 
@@ -312,10 +332,13 @@ class FirmwareLaw:
     @staticmethod
     def position(vehicle, ctrl, traj, t, body, state, dt_pos):
         ref = evaluate(traj, t)
-        pos, vel = observed_position_velocity(traj, t, body)
-        out, state = position_velocity(ctrl, ref.pos, pos, vel, euler_degrees(body.quat)[2],
-                                       state, 1.0 / dt_pos)
-        return jnp.concatenate([out, (ref.yaw * DEG)[None]]), state
+        loop_state, prev_vel = state
+        pos, vel = led_observation(ctrl, traj, t, body, prev_vel, dt_pos)
+        out, loop_state = position_velocity(ctrl, ref.pos, pos, vel,
+                                            euler_degrees(body.quat)[2], loop_state,
+                                            1.0 / dt_pos)
+        return (jnp.concatenate([out, (ref.yaw * DEG)[None]]),
+                (loop_state, observed_position_velocity(traj, t, body)[1]))
 
     @staticmethod
     def attitude(ctrl, packet, body, state, dt_att):
@@ -327,8 +350,8 @@ class FirmwareLaw:
     def mixer(vehicle, ctrl, command, body, rate_state, mixer_state, consts, dt_mix):
         torques, rate_state = rate_torques(ctrl, command[:3], body.omega_b, rate_state,
                                            1.0 / dt_mix)
-        pwm = power_distribution(ctrl, command[3], torques)
-        u = jnp.clip(pwm_rotor_thrusts(vehicle, ctrl, pwm), 0.0, consts.eta_max)
+        u, mixer_state = firmware_motors(vehicle, ctrl, command[3], torques, mixer_state,
+                                         consts, dt_mix)
         return u, rate_state, mixer_state
 
 
@@ -345,9 +368,9 @@ class MellingerLaw:
     @staticmethod
     def position(vehicle, ctrl, traj, t, body, state, dt_pos):
         ref = evaluate(traj, t)
-        pos, vel = observed_position_velocity(traj, t, body)
+        pos, vel = led_observation(ctrl, traj, t, body, state, dt_pos)
         packet = jnp.concatenate([ref.pos, ref.vel, ref.acc, pos, vel, (ref.yaw * DEG)[None]])
-        return packet, state
+        return packet, observed_position_velocity(traj, t, body)[1]
 
     @staticmethod
     def attitude(ctrl, packet, body, state, dt_att):
@@ -358,8 +381,8 @@ class MellingerLaw:
 
     @staticmethod
     def mixer(vehicle, ctrl, command, body, rate_state, mixer_state, consts, dt_mix):
-        pwm = power_distribution(ctrl, command[0], command[1:])
-        u = jnp.clip(pwm_rotor_thrusts(vehicle, ctrl, pwm), 0.0, consts.eta_max)
+        u, mixer_state = firmware_motors(vehicle, ctrl, command[0], command[1:], mixer_state,
+                                         consts, dt_mix)
         return u, rate_state, mixer_state
 
 
@@ -393,15 +416,19 @@ def firmware_setup(vehicle: Vehicle, ctrl, traj: Trajectory, config: SimConfig,
     hover = hover_counts(vehicle, ctrl)
     times_f = -jnp.arange(config.position_delay_capacity).astype(dtype) * loops.dt_position
     u0 = pwm_rotor_thrusts(vehicle, ctrl, power_distribution(ctrl, hover, jnp.zeros(3, dtype)))
+    hover_mix = legacy_mix(hover, jnp.zeros(3, dtype))
+    # the position lead's last velocity: the velocity the loop sees at the start
+    vel0 = observed_position_velocity(traj, zero, body0)[1]
     history_eta = jnp.tile(u0, (config.mixer_delay_capacity, 1))
     if isinstance(ctrl, CrazyflieMellinger):
         past_body = ((lambda t: body0) if isinstance(traj, SetpointTrack)
                      else (lambda t: reference_body_state(traj, t)))
         history_f = jax.vmap(lambda t: MellingerLaw.position(
-            vehicle, ctrl, traj, t, past_body(t), (), loops.dt_position)[0])(times_f)
+            vehicle, ctrl, traj, t, past_body(t), past_body(t).vel, loops.dt_position)[0])(
+                times_f)
         return _initial_carry(
-            config, loops, consts, body0, u0, history_f, history_eta, position_state=(),
-            rate_state=(), mixer_state=(),
+            config, loops, consts, body0, u0, history_f, history_eta, position_state=vel0,
+            rate_state=(), mixer_state=steady_mixer_lead(hover_mix),
             attitude_state=mellinger_initial_state(ctrl, hover, position_integral,
                                                    body0.omega_b),
             command=jnp.stack([hover, zero, zero, zero]))
@@ -409,8 +436,9 @@ def firmware_setup(vehicle: Vehicle, ctrl, traj: Trajectory, config: SimConfig,
     history_f = jax.vmap(lambda t: jnp.stack([zero, zero, hover, yaw_at(t)]))(times_f)
     return _initial_carry(
         config, loops, consts, body0, u0, history_f, history_eta,
-        position_state=initial_position_state(ctrl, hover, position_integral),
-        rate_state=pid_zero(3, dtype), mixer_state=(), attitude_state=pid_zero(3, dtype),
+        position_state=(initial_position_state(ctrl, hover, position_integral), vel0),
+        rate_state=pid_zero(3, dtype), mixer_state=steady_mixer_lead(hover_mix),
+        attitude_state=pid_zero(3, dtype),
         command=jnp.stack([zero, zero, zero, hover]))
 
 
@@ -433,7 +461,7 @@ def _simulate(vehicle: Vehicle, ctrl, traj: Trajectory, config: SimConfig,
                                     loops.steps_per_mixer)
         # the mixer's command held over this step, before Δ_η (recorded only)
         sent = (delay_line_read(c.motor_line, c.step, (0, jnp.zeros((), dtype)),
-                                loops.steps_per_mixer) if record else None)
+                                loops.steps_per_mixer) if record is True else None)
 
         def wrench_at(stage):
             eta = switched_motor_response(c.eta, u_start, u_delayed, decays[stage])
@@ -454,7 +482,9 @@ def _simulate(vehicle: Vehicle, ctrl, traj: Trajectory, config: SimConfig,
                                 sum_sq=c.sum_sq + sq,
                                 max_sq=jnp.maximum(c.max_sq, sq), diverged_at=diverged_at,
                                 step=step)
-        if record:
+        if record == "positions":
+            out = body.pos
+        elif record:
             out = Trace(t=t, pos=body.pos, pos_d=p_d, vel=body.vel, quat=body.quat,
                         omega_b=body.omega_b, eta=eta, u=u_delayed, command=sent)
         else:
@@ -523,6 +553,13 @@ def rollout_trace(vehicle: Vehicle, ctrl: Controller, traj: Trajectory,
     its clip, as a system-identification flight injects a test signal (`dcjax.sysid.synthetic`).
     """
     return _simulate(vehicle, ctrl, traj, config, record=True, excitation=excitation)
+
+
+def rollout_positions(vehicle: Vehicle, ctrl, traj: Trajectory,
+                      config: SimConfig = SimConfig()):
+    """Like `rollout`, also returning the position after every physics step, (steps, 3): the
+    one trace a tracking error needs, small enough to batch and differentiate."""
+    return _simulate(vehicle, ctrl, traj, config, record="positions")
 
 
 def stack(items):

@@ -66,6 +66,21 @@ def validate_crazyflie_pid(ctrl: CrazyfliePid, position_hz: float) -> None:
             raise DcjaxError(f"crazyflie_pid.{name} = {v.tolist()} Hz: a D-filter cut-off must "
                              f"be below half the position loop's {position_hz:g} Hz (0: off)")
     validate_battery(ctrl, "crazyflie_pid")
+    validate_leads(ctrl, "crazyflie_pid")
+
+
+MAX_LEAD_S = 0.5       # a lead beyond the position loop's whole lag predicts nothing useful
+
+
+def validate_leads(ctrl, controller: str) -> None:
+    """A firmware controller's compensation stages: leads in [0, MAX_LEAD_S] s, a rate
+    low-pass time constant >= 0."""
+    for name in ("position_lead", "mixer_lead"):
+        v = check_nonnegative(f"{controller}.{name}", np.asarray(getattr(ctrl, name)), "s")
+        if np.any(v > MAX_LEAD_S):
+            raise DcjaxError(f"{controller}.{name} = {v.tolist()} s: a lead must lie in "
+                             f"[0, {MAX_LEAD_S:g}] s")
+    check_nonnegative(f"{controller}.mixer_lead_tau", np.asarray(ctrl.mixer_lead_tau), "s")
 
 
 def validate_battery(ctrl, controller: str) -> None:
@@ -92,6 +107,7 @@ def validate_crazyflie_mellinger(ctrl: CrazyflieMellinger) -> None:
                  "i_range_m_z", "kd_omega_rp"):
         check_nonnegative(f"crazyflie_mellinger.{name}", np.asarray(getattr(ctrl, name)))
     validate_battery(ctrl, "crazyflie_mellinger")
+    validate_leads(ctrl, "crazyflie_mellinger")
 
 
 def validate_firmware_controller(ctrl, position_hz: float) -> None:
