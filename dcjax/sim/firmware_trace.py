@@ -13,6 +13,7 @@ import numpy as np
 
 from dcjax.model import crazyflie_mellinger as mel
 from dcjax.model import crazyflie_pid as fw
+from dcjax.model.firmware_leads import led_measurement
 from dcjax.model.pwm import COMMAND_MAPS, DEFAULT_VBAT_REF, command_for_thrust
 from dcjax.model.trajectory import HELD_TOL_S, SetpointTrack
 from dcjax.model.vehicle import Vehicle
@@ -25,6 +26,22 @@ def held(times, values, at):
     i = np.clip(np.searchsorted(times, np.asarray(at) + HELD_TOL_S, side="right") - 1, 0,
                 len(times) - 1)
     return values[i]
+
+
+def sample_weights(dt: float, steps: int, t):
+    """Where log sample times t (s from the start) fall in a trace sampled after every physics
+    step (at dt, 2dt, ..., steps·dt): the index of the step before each and the weight of the
+    one after, linear as `np.interp` (held at the trace's ends). positions[i]·(1 − w) +
+    positions[i + 1]·w is the trace at t."""
+    x = np.asarray(t, np.float64) / dt - 1.0          # fractional trace row of each time
+    x = np.clip(x, 0.0, steps - 1.0)
+    i = np.minimum(np.floor(x).astype(np.int64), steps - 2)
+    return i, x - i
+
+
+def at_samples(values, index, weight):
+    """A trace's values at the samples of `sample_weights` (NumPy or JAX arrays)."""
+    return values[index] * (1.0 - weight)[:, None] + values[index + 1] * weight[:, None]
 
 
 def simulated_pwm(vehicle: Vehicle, ctrl, thrusts):
@@ -40,7 +57,8 @@ def simulated_pwm(vehicle: Vehicle, ctrl, thrusts):
 
 def position_commands(vehicle: Vehicle, ctrl, track: SetpointTrack, trace, config: SimConfig):
     """The position loop's (roll°, legacy pitch°, thrust counts) at each of its ticks along the
-    simulated flight, recomputed from the trace (the loop is deterministic), and the tick times."""
+    simulated flight, recomputed from the trace (the loop is deterministic, its position lead
+    too), and the tick times."""
     loops = loop_structure(vehicle, config)
     every = loops.steps_per_position
     ticks = loops.position_ticks
@@ -55,6 +73,10 @@ def position_commands(vehicle: Vehicle, ctrl, track: SetpointTrack, trace, confi
     setpoint = held(np.asarray(track.times), np.asarray(track.pos), t)
     error = held(np.asarray(track.times), np.asarray(track.estimate_error), t)
     pos, vel = pos + error[:, :3], vel + error[:, 3:]      # what the loop saw (closed_loop)
+    prev_vel = np.concatenate([vel[:1], vel[:-1]])
+    pos, vel = (np.asarray(x) for x in led_measurement(pos, vel, prev_vel,
+                                                       float(ctrl.position_lead),
+                                                       loops.dt_position))
 
     def step(state, inputs):
         sp, p, v, q = inputs

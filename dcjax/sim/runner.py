@@ -16,7 +16,7 @@ import numpy as np
 
 from dcjax.errors import DcjaxError
 from dcjax.sim.clock import SimConfig, check_delays, check_precision
-from dcjax.sim.closed_loop import rollout, rollout_trace
+from dcjax.sim.closed_loop import rollout, rollout_positions, rollout_trace
 
 
 def configure_jax(devices: int | None = None, cache: bool = True) -> None:
@@ -188,7 +188,8 @@ def single_rollout_program(trace: bool):
 def rollout_program(config: SimConfig, trace: bool, devices: tuple):
     """jit(vmap(rollout)) for `config`, inputs and outputs sharded over `devices` (cached, so a
     new batch of the same shape never compiles again)."""
-    fn = functools.partial(rollout_trace if trace else rollout, config=config)
+    fn = functools.partial({True: rollout_trace, False: rollout,
+                            "positions": rollout_positions}[trace], config=config)
     shard, _ = batch_sharding(devices)
     return jax.jit(jax.vmap(fn), in_shardings=shard, out_shardings=shard,
                    compiler_options=compiler_options(devices)), shard
@@ -201,7 +202,8 @@ def run_batch(vehicles, ctrls, trajs, config: SimConfig = SimConfig(), *, trace:
     Args:
         vehicles, ctrls, trajs: stacked pytrees of one batch size n (NumPy or JAX arrays).
         config: static settings; the plant delays must fit its ring buffers (checked).
-        trace: also return the `Trace` of every rollout (memory grows with the horizon).
+        trace: also return the `Trace` of every rollout (memory grows with the horizon);
+            "positions": only the position after every physics step, (n, steps, 3).
         devices: devices to shard over (default: every local device).
         chunk_size: rollouts per compiled call (default: the whole batch in one call).
         pad_to: pad every call to at least this many rollouts, so that batches of different
@@ -209,7 +211,8 @@ def run_batch(vehicles, ctrls, trajs, config: SimConfig = SimConfig(), *, trace:
         on_done: called with the number of rollouts finished after each call.
 
     Returns:
-        `Metrics` of NumPy arrays (n,), or (Metrics, Trace) with trace=True.
+        `Metrics` of NumPy arrays (n,), or (Metrics, Trace) with trace=True, or
+        (Metrics, positions) with trace="positions".
     """
     check_precision(config.dtype)
     check_delays(vehicles, config)
