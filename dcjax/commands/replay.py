@@ -47,14 +47,21 @@ from dcjax.sim import runner
 from dcjax.sim.clock import SimConfig, capacities_for_all, check_precision
 from dcjax.sim.closed_loop import stack
 from dcjax.sim.firmware_trace import (
+    at_samples,
     held,
     logged_mellinger_integrals,
     logged_position_loops,
     position_commands,
+    sample_weights,
     simulated_pwm,
 )
 from dcjax.sim.validation import validate_crazyflie_mellinger, validate_crazyflie_pid
-from dcjax.sysid.replaylog import ReplayFlight, load_replay_flight
+from dcjax.sysid.replaylog import (
+    FEEDFORWARD_WINDOW_S,
+    ReplayFlight,
+    load_replay_flight,
+    setpoint_feedforward,
+)
 
 TOP_KEYS = {"name", "vehicle", "plants", "controller", "gains", "format", "estimate", "logs",
             "whatif"}
@@ -94,6 +101,7 @@ class ReplaySpec:
     flight_controllers: tuple   # per flight: a CONTROLLERS name
     whatif: dict
     raw: dict
+    feedforward: bool = False   # also re-fly each flight with its setpoint's feed-forward
 
 
 def parse_gains(value, config_dir: str) -> tuple[dict, str]:
@@ -168,11 +176,20 @@ def parse_replay(raw: dict, name: str = "replay", config_dir: str = ".") -> Repl
     if not flights:
         raise DcjaxError("logs.flights is empty: give at least one flight log")
     plants = parse_plants(raw.get("plants", []), label, config_dir)
+    whatif = raw.get("whatif", {})
+    feedforward = False
+    if isinstance(whatif, dict) and "feedforward" in whatif:
+        whatif = dict(whatif)
+        feedforward = whatif.pop("feedforward")
+        if not isinstance(feedforward, bool):
+            raise DcjaxError(f"whatif.feedforward must be true or false (re-fly each flight "
+                             f"with its setpoint's velocity and acceleration sent as "
+                             f"feed-forward), got {show(feedforward)}")
     return ReplaySpec(name=parse_name(raw, name), vehicle_label=label, vehicle=vehicle,
                       plants=plants, gains=gains, gains_source=source, controller=controller,
                       fmt=fmt,
                       estimate=estimate, flights=flights, flight_controllers=tuple(per_flight),
-                      whatif=parse_whatif(raw.get("whatif", {})), raw=raw)
+                      whatif=parse_whatif(whatif), feedforward=feedforward, raw=raw)
 
 
 def parse_plants(value, label: str, config_dir: str) -> tuple:
@@ -202,9 +219,10 @@ def parse_whatif(table) -> dict:
     """[whatif]: axes of WHATIF_AXES, each a list or {start, stop, num}; added delays and lags
     >= 0, a delay scale > 0."""
     if not isinstance(table, dict):
-        raise DcjaxError(f"[whatif] must be a table of axes {sorted(WHATIF_AXES)}, got "
+        raise DcjaxError(f"[whatif] must be a table of axes {sorted(WHATIF_AXES)} (and "
+                         f"feedforward = true), got "
                          f"{show(table)}")
-    check_keys("[whatif]", table, set(WHATIF_AXES))
+    check_keys("[whatif]", table, set(WHATIF_AXES) | {"feedforward"})
     axes = {}
     for axis, spec in table.items():
         values = parse_grid_axis(f"whatif.{axis}", spec)
@@ -232,7 +250,7 @@ def setpoint_track(flight: ReplayFlight, n: int, position_integral,
     pad = n - times.shape[0]
     last = times[-1]
     times = np.concatenate([times, last + 1.0 + np.arange(pad)])
-    edge = lambda x: np.concatenate([x, np.repeat(x[-1:], pad, axis=0)])  # noqa: E731
+    edge = lambda x: edge_padded(x, n)  # noqa: E731
     return SetpointTrack(times=times, pos=edge(flight.setpoint), yaw=edge(flight.setpoint_yaw),
                          start_pos=flight.pos[0], start_vel=flight.vel[0],
                          start_quat=flight.quat[0], start_omega=flight.gyro[0],
@@ -369,6 +387,42 @@ def run_whatif(spec: ReplaySpec, flights: list[ReplayFlight], tracks, ctrls) -> 
     return out
 
 
+IGNORES_FEEDFORWARD = ("the PID cascade's position mode (modeAbs) ignores a setpoint's velocity "
+                       "and acceleration: its position PIDs' output replaces the velocity "
+                       "setpoint (position_controller_pid.c)")
+
+
+def run_feedforward(spec: ReplaySpec, controller: str, flights: list[ReplayFlight], tracks,
+                    ctrls, config: SimConfig) -> list[dict]:
+    """Every flight re-flown with its setpoint's velocity and acceleration sent as
+    feed-forward (`replaylog.setpoint_feedforward`), as a full-state setpoint would carry them:
+    the predicted RMSE then (the share of the predicted RMSE the missing feed-forward accounts
+    for is set beside it). The Mellinger controller uses them; the PID's position mode ignores
+    them."""
+    if controller != "crazyflie_mellinger":
+        return [{"rmse_m": None, "accounts_for": None, "note": IGNORES_FEEDFORWARD}
+                for _ in flights]
+    fed = [dataclasses.replace(tr, feedforward=edge_padded(
+        setpoint_feedforward(f.t, f.setpoint), tr.times.shape[0])) for f, tr in zip(flights, tracks)]
+    metrics, positions = runner.run_batch(stack([spec.vehicle] * len(flights)), stack(ctrls),
+                                          stack(fed), config, trace="positions")
+    out = []
+    for k, f in enumerate(flights):
+        index, weight = sample_weights(config.dt, positions.shape[1], f.t - f.t[0])
+        rmse = rms(at_samples(positions[k], index, weight) - f.setpoint)
+        out.append({"rmse_m": None if bool(metrics.diverged[k]) else rmse,
+                    "accounts_for": None,      # set beside the predicted RMSE
+                    "note": "setpoint velocity and acceleration (a local quadratic fit over "
+                            f"{FEEDFORWARD_WINDOW_S:g} s) sent as a full-state setpoint "
+                            "carries them"})
+    return out
+
+
+def edge_padded(x: np.ndarray, n: int) -> np.ndarray:
+    """x (N, ...) padded to n rows by holding the last."""
+    return np.concatenate([x, np.repeat(x[-1:], n - x.shape[0], axis=0)])
+
+
 # ---- the metrics --------------------------------------------------------------------------------
 
 def rms(x) -> float:
@@ -387,19 +441,15 @@ def best_lag(t, setpoint, pos) -> float:
     return round(float(lags[int(np.argmin(errs))]), 6)
 
 
-def sampled(trace_t, values, t):
-    """A trace's values (sampled after every physics step) at times t (linear)."""
-    return np.stack([np.interp(t, trace_t, values[:, j]) for j in range(values.shape[1])], -1)
-
-
 def flight_record(spec: ReplaySpec, flight: ReplayFlight, ctrl, track, trace,
                   config: SimConfig) -> dict:
     t = flight.t - flight.t[0]
-    sim_pos = sampled(np.asarray(trace.t), np.asarray(trace.pos), t)
+    index, weight = sample_weights(config.dt, np.shape(trace.pos)[0], t)
+    sim_pos = at_samples(np.asarray(trace.pos), index, weight)
     measured = rms(flight.pos - flight.setpoint)
     predicted = rms(sim_pos - flight.setpoint)
-    pwm = simulated_pwm(spec.vehicle, ctrl, sampled(np.asarray(trace.t),
-                                                    np.asarray(trace.command), t))
+    pwm = simulated_pwm(spec.vehicle, ctrl, at_samples(np.asarray(trace.command), index,
+                                                       weight))
     record = {
         "log": log_name(flight), "path": flight.path, "controller": flight.controller,
         "logged_controller": flight.logged_controller,
@@ -573,6 +623,26 @@ def whatif_table(records: list[dict], axes: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def feedforward_table(records: list[dict]) -> str:
+    """Per flight: the measured and predicted RMSE, the predicted RMSE with the setpoint's
+    feed-forward, and the share of the predicted RMSE the missing feed-forward accounts for."""
+    lines = ["| flight | controller | measured RMSE (m) | predicted (m) | with feed-forward (m) | "
+             "missing feed-forward accounts for |", "|---|---|---|---|---|---|"]
+    for r in records:
+        ff = r.get("feedforward")
+        if r["excluded"] or ff is None:
+            continue
+        if ff["rmse_m"] is None:
+            cells = ("ignored by its position mode" if r["controller"] == "crazyflie_pid"
+                     else "diverged", "—")
+        else:
+            cells = (f"{ff['rmse_m']:.3f}", "—" if ff["accounts_for"] is None
+                     else f"{ff['accounts_for'] * 100:.0f} %")
+        lines.append(f"| {r['log']} | {r['controller']} | {r['measured_rmse_m']:.3f} | "
+                     f"{r['predicted_rmse_m']:.3f} | {cells[0]} | {cells[1]} |")
+    return "\n".join(lines) + "\n"
+
+
 def plants_table(summary: dict) -> str:
     """Per plant and controller, how many flights meet each agreement check and all four."""
     lines = ["| rank | plant | controller | flights | ratio | lag | replay error | z offset | "
@@ -652,14 +722,17 @@ def plot_flight(record: dict, out_file: str):
 
 
 def replay_size(spec: ReplaySpec, flights: list[ReplayFlight]) -> Size:
-    """The replay's rollouts (a traced one per flight, and a forward one per flight and what-if
-    point) and their memory, counted before anything is flown (each candidate plant re-flies
-    the same batches after the last: the peak memory is one plant's)."""
+    """The replay's rollouts (a traced one per flight, another with the feed-forward, and a
+    forward one per flight and what-if point) and their memory, counted before anything is
+    flown (each candidate plant re-flies the same batches after the last: the peak memory is
+    one plant's)."""
     seconds = max(f.t[-1] - f.t[0] for f in flights)
     steps = int(round(seconds / SimConfig().dt)) + 1
     n = len(flights)
     points = 1 + sum(len(v) for v in spec.whatif.values()) if spec.whatif else 0
     size = forward_size(n, n, "float64", trace_steps=steps)
+    if spec.feedforward:                 # re-flown once more, keeping the positions
+        size = size + forward_size(n, n, "float64", trace_steps=steps)
     return size + forward_size(n * points, n * points, "float64") if points else size
 
 
@@ -708,6 +781,8 @@ def replay_flights(spec: ReplaySpec, progress: bool = True,
             on = dataclasses.replace(spec, vehicle=plant)
             config, ctrls, tracks, memories, metrics, trace = fly(on, controller, group)
             whatif = run_whatif(on, group, tracks, ctrls) if spec.whatif else [None] * len(group)
+            fed = (run_feedforward(on, controller, group, tracks, ctrls, config)
+                   if spec.feedforward else [None] * len(group))
             for i, f in enumerate(group):
                 one = jax.tree.map(lambda x, i=i: x[i], trace)
                 record = flight_record(on, f, ctrls[i], tracks[i], one, config)
@@ -716,6 +791,11 @@ def replay_flights(spec: ReplaySpec, progress: bool = True,
                 record["start_memory"] = memories[i]
                 if whatif[i] is not None:
                     record["whatif"] = whatif[i]
+                if fed[i] is not None:
+                    record["feedforward"] = fed[i]
+                    if fed[i]["rmse_m"] is not None and record["diverged_at_s"] is None:
+                        fed[i]["accounts_for"] = 1.0 - fed[i]["rmse_m"] / record[
+                            "predicted_rmse_m"]
                 per_plant.setdefault(f.path, {})[label] = record
             del trace
         for f in group:
@@ -754,6 +834,8 @@ def write_outputs(spec: ReplaySpec, result: dict, ordered: list[dict], out_dir: 
     text = f"# replay {spec.name}: {spec.vehicle_label}\n\n" + replay_table(ordered)
     if spec.whatif:
         text += "\n## What if\n\n" + whatif_table(ordered, spec.whatif)
+    if spec.feedforward:
+        text += "\n## With the setpoint's feed-forward\n\n" + feedforward_table(ordered)
     if spec.plants:
         text += "\n## Plants\n\n" + plants_table(result["plants"])
         if spec.whatif:

@@ -185,6 +185,9 @@ class SetpointTrack:
             velocity at each sample (m, m/s, world, (N, 6)), held: the logged onboard
             estimate's error, so that the loop flies on the estimate the vehicle flew on (zeros:
             on the state itself); the chapter's controllers ignore it.
+        feedforward: the setpoint's velocity and acceleration at each sample (m/s, m/s², world,
+            (N, 6)), held, as a full-state setpoint carries them; None: an absolute-position
+            setpoint, which carries none.
     """
 
     times: jax.Array
@@ -197,6 +200,7 @@ class SetpointTrack:
     stop: jax.Array
     start_position_integral: jax.Array
     estimate_error: jax.Array
+    feedforward: jax.Array | None = None
 
 
 jax.tree_util.register_dataclass(
@@ -216,12 +220,15 @@ def held_index(track: SetpointTrack, t):
 
 
 def evaluate(traj: Trajectory | SetpointTrack, t) -> Reference:
-    """The reference and its derivatives at time t (s, scalar); a held setpoint has none."""
+    """The reference and its derivatives at time t (s, scalar); a held setpoint has none but
+    its feed-forward velocity and acceleration, when it carries them."""
     if isinstance(traj, SetpointTrack):
         i = held_index(traj, t)
         zero = jnp.zeros_like(traj.pos[i])
         yaw0 = jnp.zeros_like(traj.yaw[i])
-        return Reference(pos=traj.pos[i], vel=zero, acc=zero, jerk=zero, snap=zero,
+        vel, acc = ((zero, zero) if traj.feedforward is None
+                    else (traj.feedforward[i, :3], traj.feedforward[i, 3:]))
+        return Reference(pos=traj.pos[i], vel=vel, acc=acc, jerk=zero, snap=zero,
                          yaw=traj.yaw[i], yaw_rate=yaw0, yaw_acc=yaw0)
     d = _sinusoid_derivatives(traj.amplitude, traj.omega, traj.phase, t, 5)
     yo, ya, yw, yp = traj.yaw[0], traj.yaw[1], traj.yaw[2], traj.yaw[3]

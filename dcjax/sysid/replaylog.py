@@ -113,6 +113,35 @@ class ReplayFlight:
         return float(self.t[0]), float(self.t[-1])
 
 
+FEEDFORWARD_WINDOW_S = 0.25    # the local quadratic fit's span
+SETPOINT_JUMP_M = 0.1          # a setpoint step larger than this between samples is a jump
+
+
+def setpoint_feedforward(t, setpoint, window_s: float = FEEDFORWARD_WINDOW_S) -> np.ndarray:
+    """The setpoint's velocity and acceleration, (N, 6), m/s and m/s², world: the derivatives
+    of a quadratic fitted by least squares to the samples within ±window_s/2 of each (the
+    logged setpoints arrive unevenly, so a plain difference is noise), and zero within a window
+    of a jump (a step of more than SETPOINT_JUMP_M between samples, as where a flight's path
+    begins away from the vehicle), which has no velocity to send."""
+    t = np.asarray(t, np.float64)
+    x = np.asarray(setpoint, np.float64)
+    half = 0.5 * window_s
+    lo = np.searchsorted(t, t - half, side="left")
+    hi = np.searchsorted(t, t + half, side="right")
+    out = np.zeros((t.shape[0], 6))
+    for i in range(t.shape[0]):
+        dt = t[lo[i]:hi[i]] - t[i]
+        if dt.shape[0] < 3:
+            continue
+        basis = np.stack([np.ones_like(dt), dt, dt * dt], -1)
+        coef = np.linalg.lstsq(basis, x[lo[i]:hi[i]], rcond=None)[0]
+        out[i, :3], out[i, 3:] = coef[1], 2.0 * coef[2]
+    steps = np.linalg.norm(np.diff(x, axis=0), axis=-1) > SETPOINT_JUMP_M
+    for j in np.flatnonzero(steps):
+        out[(t >= t[j] - window_s) & (t <= t[j + 1] + window_s)] = 0.0
+    return out
+
+
 def _runs(mask):
     edges = np.flatnonzero(np.diff(np.r_[0, mask.astype(int), 0]))
     return edges.reshape(-1, 2)

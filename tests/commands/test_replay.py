@@ -5,70 +5,26 @@ import csv
 import json
 import re
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from dcjax.commands.cli import main
 from dcjax.commands.replay import best_lag, parse_replay, replay
-from dcjax.commands.vehicle_file import vehicle_toml
 from dcjax.model.crazyflie_mellinger import crazyflie_mellinger
 from dcjax.model.crazyflie_pid import crazyflie_pid
-from dcjax.model.trajectory import SetpointTrack
-from dcjax.model.vehicle import crazyflie
-from dcjax.sim.clock import SimConfig, capacities_for_all
-from dcjax.sim.closed_loop import rollout_trace
-from dcjax.sysid.synthetic import write_replay_log
+from synthetic_flights import circle_setpoints, fly_and_log, track
 
 F64 = jnp.float64
-
-
-def _track(sp, start_pos, estimate_error=None) -> SetpointTrack:
-    """A held setpoint sampled at 100 Hz from rest at start_pos, level, with no position-loop
-    memory; the estimate's error (N, 6) the loop flies on (None: none)."""
-    n = sp.shape[0]
-    times = np.arange(n) * 0.01
-    error = np.zeros((n, 6)) if estimate_error is None else estimate_error
-    return SetpointTrack(times=jnp.asarray(times), pos=jnp.asarray(sp), yaw=jnp.zeros(n, F64),
-                         start_pos=jnp.asarray(start_pos, F64), start_vel=jnp.zeros(3, F64),
-                         start_quat=jnp.array([1.0, 0.0, 0.0, 0.0], F64),
-                         start_omega=jnp.zeros(3, F64), stop=jnp.asarray(times[-1], F64),
-                         start_position_integral=jnp.zeros(3, F64),
-                         estimate_error=jnp.asarray(error, F64))
-
-
-def _fly_and_log(track, folder, name, controller=crazyflie_pid):
-    """The track flown by a firmware controller (default crazyflie_pid) on the preset at thrust
-    to weight 2, written as a NanoBench log after 0.5 s on the ground; (log, plant file,
-    trace)."""
-    with jax.enable_x64(True):
-        v = crazyflie(F64, thrust_to_weight=2.0)
-        ctrl = controller(F64)
-        config = capacities_for_all([v], SimConfig(duration=track.times.shape[0] * 0.01,
-                                                   dtype="float64", divergence_bound=5.0))
-        _, trace = jax.jit(rollout_trace, static_argnames="config")(v, ctrl, track,
-                                                                    config=config)
-        log = folder / f"{name}.csv"
-        write_replay_log(str(log), v, ctrl, track, trace, config)
-        plant = folder / "plant.toml"
-        plant.write_text(vehicle_toml(v))
-    return log, plant, trace
-
-
-def _circle(n=600, radius=0.5, period=6.0, start_s=0.0):
-    """A circle at 1 m, begun after start_s (held at its start until then), sampled at 100 Hz."""
-    phase = np.maximum(np.arange(n) * 0.01 - start_s, 0.0) * 2.0 * np.pi / period
-    return np.stack([radius * np.cos(phase), radius * np.sin(phase), np.ones(n)], -1)
 
 
 @pytest.fixture(scope="module")
 def flown(tmp_path_factory):
     """A 6 s slow circle (r = 0.5 m, 6 s period) from its start at rest, setpoints at 100 Hz,
     flown by crazyflie_pid on the preset at thrust to weight 2, and its NanoBench log."""
-    sp = _circle()
+    sp = circle_setpoints()
     folder = tmp_path_factory.mktemp("replay")
-    log, plant, trace = _fly_and_log(_track(sp, sp[0]), folder, "synthetic_circle")
+    log, plant, trace = fly_and_log(track(sp, sp[0]), folder, "synthetic_circle")
     return folder, log, plant, trace
 
 
@@ -104,9 +60,9 @@ def test_a_replayed_synthetic_flight_reproduces_itself(flown, tmp_path):
 def climbed(tmp_path_factory):
     """A flight that builds up position-loop memory before its circle: 2.5 s climbing from
     0.3 m to a 1 m setpoint, then a 5.5 s circle (5 s period); its trace, log and plant."""
-    sp = _circle(n=800, period=5.0, start_s=2.5)
+    sp = circle_setpoints(n=800, period=5.0, start_s=2.5)
     folder = tmp_path_factory.mktemp("climbed")
-    log, plant, trace = _fly_and_log(_track(sp, [0.5, 0.0, 0.3]), folder, "climbed")
+    log, plant, trace = fly_and_log(track(sp, [0.5, 0.0, 0.3]), folder, "climbed")
     return folder, log, plant, trace, sp
 
 
@@ -148,9 +104,9 @@ def test_the_position_loop_flies_on_the_logged_estimate(tmp_path):
     it, so the vehicle holds off its setpoint), logged with that estimate: replayed on the
     logged estimate it reproduces itself; replayed on the state itself it misses by the
     offset."""
-    sp = _circle()
+    sp = circle_setpoints()
     error = np.tile([0.05, 0.0, 0.0, 0.0, 0.1, 0.0], (600, 1))
-    log, plant, _ = _fly_and_log(_track(sp, sp[0], error), tmp_path, "estimated")
+    log, plant, _ = fly_and_log(track(sp, sp[0], error), tmp_path, "estimated")
     raw = {"vehicle": str(plant), "logs": {"flights": [str(log)]}}
     (logged,) = replay(parse_replay(raw), None, progress=False)["flights"]
     (none,) = replay(parse_replay({**raw, "estimate": "none"}), None,
@@ -333,11 +289,11 @@ def test_a_replay_over_the_memory_limit_is_refused_before_flying(flown, tmp_path
 def mellinger_flown(tmp_path_factory):
     """A trefoil-like path (a 0.5 m circle, 7 s period, whose height swings ±0.15 m twice a
     turn) flown by crazyflie_mellinger from rest, and its NanoBench log."""
-    sp = _circle(n=700, period=7.0)
+    sp = circle_setpoints(n=700, period=7.0)
     phase = np.arange(700) * 0.01 * 2.0 * np.pi / 7.0
     sp[:, 2] = 1.0 + 0.15 * np.sin(2.0 * phase)
     folder = tmp_path_factory.mktemp("mellinger")
-    log, plant, trace = _fly_and_log(_track(sp, sp[0]), folder, "mellinger_trefoil",
+    log, plant, trace = fly_and_log(track(sp, sp[0]), folder, "mellinger_trefoil",
                                      crazyflie_mellinger)
     return folder, log, plant, trace
 
@@ -361,6 +317,24 @@ def test_a_replayed_synthetic_mellinger_flight_reproduces_itself(mellinger_flown
     assert record["attitude_cmd_rmse_deg"] is None and record["thrust_cmd_nrmse"] is None
     assert "not in the log" in record["commands_not_logged"]
     assert record["start_memory"]["commands_not_logged"]
+
+
+def test_the_feedforward_whatif_feeds_the_mellinger_and_not_the_pid(flown, mellinger_flown):
+    """whatif.feedforward: the Mellinger flight re-flown with its setpoint's velocity and
+    acceleration tracks closer than without (its controller uses them), the share it accounts
+    for is 1 − with/without; the PID flight's is null, saying its position mode ignores them."""
+    from dcjax.errors import DcjaxError
+
+    spec = parse_replay({"vehicle": str(mellinger_flown[2]), "controller": "from_log",
+                         "logs": {"flights": [str(flown[1]), str(mellinger_flown[1])]},
+                         "whatif": {"feedforward": True}})
+    pid, mel = replay(spec, None, progress=False)["flights"]
+    assert pid["feedforward"]["rmse_m"] is None and "ignores" in pid["feedforward"]["note"]
+    ff = mel["feedforward"]
+    assert ff["rmse_m"] < 0.6 * mel["predicted_rmse_m"], (ff, mel["predicted_rmse_m"])
+    assert ff["accounts_for"] == pytest.approx(1.0 - ff["rmse_m"] / mel["predicted_rmse_m"])
+    with pytest.raises(DcjaxError, match="whatif.feedforward must be true or false"):
+        parse_replay({"logs": {"flights": [str(flown[1])]}, "whatif": {"feedforward": 1}})
 
 
 def test_log_info_names_the_controller_a_log_shows(flown, mellinger_flown):
