@@ -67,9 +67,9 @@ def _cmd_sweep(args) -> int:
 
 
 def _cmd_tune(args) -> int:
-    from dcjax.commands.tune import load_tune, run_tune_file
+    from dcjax.commands.tune import run_tune_file, tune_dtype
 
-    _enable_x64_if_asked(load_tune(args.config).config.dtype)
+    _enable_x64_if_asked(tune_dtype(args.config))
     run_tune_file(args.config, out_dir=args.out, progress=not args.no_progress,
                   resume=args.resume, max_memory_gb=args.max_memory_gb)
     return 0
@@ -223,10 +223,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_sweep)
 
-    p = sub.add_parser("tune", help="tune the delay compensation by gradient descent")
+    p = sub.add_parser("tune", help="tune the delay compensation, or a vehicle's firmware gains "
+                                    "through its replayed flights, by gradient descent")
     p.add_argument("config", help="tune config (TOML); see docs/tune.md")
     p.add_argument("--out", default=None, help="output folder (default: results/<config name>)")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted tune")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted tune (of the chapter's compensation)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_tune)
 

@@ -121,12 +121,29 @@ def identify(config, *, progress: bool = False) -> Result:
 
 
 def tune(config, *, progress: bool = False) -> Result:
-    """Tune the delay compensation by gradient descent (docs/tune.md), in the config's dtype.
-    Returns a `Result`: `.final_lead_times`, `.final_rmse_m`, `.history`, ...;
-    `.write(out_dir)` writes tune.json and convergence.png."""
+    """Tune by gradient descent (docs/tune.md). A config with `replay` tunes a real vehicle's
+    firmware gains and compensation stages through its replayed flights within a delay margin,
+    in float64: `.gains`, `.flights` (per flight and plant: RMSE and margin, flown and tuned),
+    `.held_out`, `.front`; `.write(out_dir)` writes tune.json, tune.md, gains.toml,
+    set_parameters.py and front.png. Otherwise it tunes the chapter's compensation in the
+    config's dtype: `.final_lead_times`, `.final_rmse_m`, `.history`, ...; `.write(out_dir)`
+    writes tune.json and convergence.png."""
     from dcjax.commands import tune as command
+    from dcjax.commands import tune_flights
 
     raw, name, folder = _config(config, "tune")
+    if tune_flights.is_flight_tune(raw):
+        from dcjax.commands.outputs import replaced_folder
+
+        with jax.enable_x64(True):
+            spec = tune_flights.parse_flight_tune(raw, name=name, config_dir=folder)
+            result = tune_flights.tune_vehicle(spec, progress=progress)
+
+        def write(out_dir):
+            with replaced_folder(out_dir) as stage:
+                tune_flights.write_flight_tune(spec, result, stage)
+
+        return Result("tune", Record.of(result), write)
     spec = command.parse_tune(raw, name=name, config_dir=folder)
     with _precision(spec.config.dtype):
         result = command.tune(spec, progress=progress)

@@ -480,9 +480,24 @@ def write_tune(result: dict, out_dir: str) -> None:
     plot_convergence(result, os.path.join(out_dir, "convergence.png"))
 
 
+def tune_dtype(path: str) -> str:
+    """The precision a tune config runs in: float64 through replayed flights (as replay), the
+    config's dtype otherwise."""
+    from dcjax.commands.tune_flights import is_flight_tune
+
+    return "float64" if is_flight_tune(read_toml(path, "tune")) else load_tune(path).config.dtype
+
+
 def run_tune_file(path: str, out_dir: str | None = None, progress: bool = True,
                   resume: bool = False, max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> dict:
     """The `dcjax tune` command."""
+    from dcjax.commands import tune_flights
+
+    if tune_flights.is_flight_tune(read_toml(path, "tune")):
+        if resume:
+            raise DcjaxError("--resume continues a tune of the chapter's compensation; a tune "
+                             "through replayed flights runs whole (minutes): run it again")
+        return tune_flights.run_flight_tune_file(path, out_dir, progress, max_memory_gb)
     spec = load_tune(path)
     check_size(f"the tune {spec.name!r}", tune_size(spec), max_memory_gb)
     out_dir = writable_folder(out_dir or os.path.join("results", spec.name))
