@@ -46,16 +46,7 @@ from dcjax.commands.outputs import (
     save_figure,
     write_json,
 )
-from dcjax.commands.replay import (
-    GROWTH,
-    ReplaySpec,
-    flight_gains,
-    load_replay,
-    log_name,
-    setpoint_track,
-    sim_config,
-    start_memories,
-)
+from dcjax.commands.replay import load_replay
 from dcjax.commands.sizing import (
     DEFAULT_MAX_MEMORY_GB,
     Size,
@@ -70,6 +61,15 @@ from dcjax.sim import runner
 from dcjax.sim.clock import SimConfig, check_precision
 from dcjax.sim.closed_loop import rollout, rollout_positions, stack
 from dcjax.sim.firmware_trace import at_samples, sample_weights
+from dcjax.sysid.replay import (
+    GROWTH,
+    ReplaySpec,
+    flight_gains,
+    log_name,
+    setpoint_track,
+    sim_config,
+    start_memories,
+)
 from dcjax.sysid.replaylog import load_replay_flight
 
 TOP_KEYS = {"name", "description", "replay", "controller", "train", "free", "margin",

@@ -8,7 +8,8 @@ import pytest
 
 import dcjax
 from dcjax import DcjaxError
-from dcjax.commands.margin import Row, _flown, _within, parse_margin, run_margin, vehicle_config
+from dcjax.commands.margin import parse_margin, run_margin
+from dcjax.sim.margin_search import Row, _flown, _within, vehicle_config
 from dcjax.commands.sweep import parse_sweep, run_sweep
 from dcjax.sim import runner
 

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from dcjax.commands.cli import main
-from dcjax.commands.replay import best_lag, parse_replay, replay
+from dcjax.commands.replay import parse_replay, replay
+from dcjax.sysid.replay import best_lag
 from dcjax.model.crazyflie_mellinger import crazyflie_mellinger
 from dcjax.model.crazyflie_pid import crazyflie_pid
 from synthetic_flights import circle_setpoints, fly_and_log, track
@@ -70,7 +71,8 @@ def test_a_replay_from_mid_flight_starts_with_the_position_loops_memory(climbed,
     """Re-flown from 3 s into the flight, the replay starts with the position integrals the
     flight had built up (the sum of the logged position error since the loop's reset, here at
     the first airborne row) and so follows it; started without them it does not."""
-    from dcjax.commands import replay as replay_module
+    from dcjax.sysid import replay as replay_module
+    from dcjax.sysid.replaylog import load_replay_flight
 
     folder, log, plant, trace, sp = climbed
     spec = parse_replay({"vehicle": str(plant), "logs": {"flights": [
@@ -93,7 +95,7 @@ def test_a_replay_from_mid_flight_starts_with_the_position_loops_memory(climbed,
 
     forgetful = [dict(m, position_integral=[0.0, 0.0, 0.0])
                  for m in replay_module.start_memories(spec, "crazyflie_pid", [
-                     replay_module.load_replay_flight(str(log), "nanobench", 3.5, 8.49)])]
+                     load_replay_flight(str(log), "nanobench", 3.5, 8.49)])]
     monkeypatch.setattr(replay_module, "start_memories", lambda *_: forgetful)
     (without,) = replay(spec, None, progress=False)["flights"]
     assert without["replay_error_m"] > 4 * record["replay_error_m"], without
