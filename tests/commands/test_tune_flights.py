@@ -12,6 +12,8 @@ import pytest
 
 import dcjax
 from dcjax.commands import tune_flights as tf
+from dcjax.sysid import flight_tune as ft
+from dcjax.sysid.replay import sim_config
 from dcjax.commands.cli import main
 from dcjax.commands.replay import parse_gains
 from synthetic_flights import circle_setpoints, fly_and_log, track
@@ -47,13 +49,13 @@ LEADS = '"delayComp.posLead" = [0.0, 0.1]\n"delayComp.mixLead" = [0.0, 0.05]'
 
 def _programs(spec):
     """The tune's batch over the training flights and its loss, as tune_vehicle builds them."""
-    flights = tf.tune_flights(spec)
-    plants = tf.plants_of(spec.replay)
+    flights = ft.tune_flights(spec)
+    plants = ft.plants_of(spec.replay)
     train = [f for f in flights if f.split == "train"]
-    config = tf.sim_config([p for _, p in plants]
-                           + [tf.with_mixer_delay(p, float(spec.grid[-1])) for _, p in plants],
-                           max(float(f.t[-1]) for f in flights))
-    data = tf.batch_args(tf.make_batch(train, plants, spec.floor_s, config))
+    config = sim_config([p for _, p in plants]
+                        + [ft.with_mixer_delay(p, float(spec.grid[-1])) for _, p in plants],
+                        max(float(f.t[-1]) for f in flights))
+    data = ft.batch_args(ft.make_batch(train, plants, spec.floor_s, config))
     return flights, plants, config, data
 
 
@@ -65,10 +67,10 @@ def test_at_the_flown_gains_the_objective_is_the_replays_predicted_rmse(flights)
     with jax.enable_x64(True):
         spec = tf.load_flight_tune(str(_config(flights, f"{KP}\n{LEADS}")))
         tuned_flights, plants, config, data = _programs(spec)
-        theta = tf.encode({"posCtlPid.xKp": 2.0, "delayComp.posLead": 0.0,
+        theta = ft.encode({"posCtlPid.xKp": 2.0, "delayComp.posLead": 0.0,
                            "delayComp.mixLead": 0.0}, spec)
-        _, (objective, _) = jax.jit(tf.make_loss(spec, config))(jnp.asarray(theta), 1.0, *data)
-        scores = tf.score(tuned_flights, plants, {}, spec.grid, spec.growth, config)
+        _, (objective, _) = jax.jit(ft.make_loss(spec, config))(jnp.asarray(theta), 1.0, *data)
+        scores = ft.score(tuned_flights, plants, {}, spec.grid, spec.growth, config)
     np.testing.assert_allclose(float(objective), replayed["syn_train"], rtol=1e-12)
     for log, rmse in replayed.items():
         (score,) = scores[log].values()
@@ -84,9 +86,9 @@ def test_forward_mode_gradients_match_central_differences(flights):
             flights, f"{KP}\n{LEADS}", margin="mixer_delay = 0.02\ngrowth = 1.001\n"
                                               "grid = [0.0, 0.02]")))
         _, _, config, data = _programs(spec)
-        loss = tf.make_loss(spec, config)
+        loss = ft.make_loss(spec, config)
         theta = jnp.asarray([0.2, 0.15, 0.1])
-        value, (objective, worst), grad = jax.jit(tf.value_and_grad(loss))(theta, 0.3, *data)
+        value, (objective, worst), grad = jax.jit(ft.value_and_grad(loss))(theta, 0.3, *data)
         at = jax.jit(lambda th: loss(th, 0.3, *data)[0])
         # a step small enough to resolve the growth ratio: near the margin it is rough on the
         # scale of 1e-4 in θ (docs/tune.md), and float64 differences stay clean at 1e-8
@@ -110,7 +112,7 @@ def test_the_tune_finds_a_known_optimum_and_writes_its_outputs(flights, tmp_path
         tuned_flights, plants, config, _ = _programs(spec)
         train = [f for f in tuned_flights if f.split == "train"]
         grid = np.arange(2.0, 8.01, 0.25)
-        rmse = [next(iter(tf.score(train, plants, {"posCtlPid.xKp": kp, "posCtlPid.yKp": kp},
+        rmse = [next(iter(ft.score(train, plants, {"posCtlPid.xKp": kp, "posCtlPid.yKp": kp},
                                    spec.grid, spec.growth, config)["syn_train"].values()))
                 ["rmse_m"] for kp in grid]
     best = int(np.argmin(rmse))
