@@ -148,13 +148,7 @@ def parse_free(table, controller: str, replay: ReplaySpec) -> tuple[tuple, dict,
     known = type(base).parameters
     free, ties, bounds = [], {}, {}
     for pname, value in table.items():
-        if pname not in known:
-            import difflib
-
-            close = difflib.get_close_matches(pname, known, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise DcjaxError(f"free: unknown {controller} parameter {pname!r}{hint} (the "
-                             f"firmware's names: docs/model.md)")
+        fw.check_parameter_name(type(base), pname, "free: ")
         if pname in NOT_TUNABLE:
             raise DcjaxError(f"free: {pname!r} is the vehicle's, not a gain to tune (tunable: "
                              f"gains, limits and the delayComp leads)")

@@ -195,6 +195,17 @@ def firmware_defaults(cls, defaults: dict, dtype, overrides: dict):
     return cls(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
 
 
+def check_parameter_name(cls, name: str, where: str = "") -> None:
+    """A DcjaxError for a name that is not one of the firmware controller `cls`'s parameters,
+    with the closest match (`where`: the config key it came from, as a prefix)."""
+    if name in cls.parameters:
+        return
+    close = difflib.get_close_matches(name, cls.parameters, n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    raise DcjaxError(f"{where}unknown {cls.name} parameter {name!r}{hint} (the firmware's "
+                     f"names: docs/model.md)")
+
+
 def with_parameters(ctrl, params: dict):
     """ctrl, a firmware controller (`CrazyfliePid` or `CrazyflieMellinger`), with parameters set
     by their firmware names ({"posCtlPid.xKp": 2.5, ...}, {"ctrlMel.kp_xy": 0.5, ...}: each
@@ -203,11 +214,7 @@ def with_parameters(ctrl, params: dict):
     table, controller = type(ctrl).parameters, type(ctrl).name
     fields = {}
     for name, value in params.items():
-        if name not in table:
-            close = difflib.get_close_matches(name, table, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise DcjaxError(f"unknown {controller} parameter {name!r}{hint} (the firmware's "
-                             f"names: docs/model.md)")
+        check_parameter_name(type(ctrl), name)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(
                 value):
             raise DcjaxError(f"{controller} parameter {name!r} = {value!r}: expected a finite "
