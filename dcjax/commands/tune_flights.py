@@ -78,6 +78,7 @@ TOP_KEYS = {"name", "description", "replay", "controller", "train", "free", "mar
             "optimizer"}
 MARGIN_KEYS = {"mixer_delay", "growth", "grid", "front"}
 CONTROLLERS = ("crazyflie_pid", "crazyflie_mellinger")
+# The vehicle's values, not gains (`check_bounds` holds the firmware's limits on the others).
 NOT_TUNABLE = ("vbat", "battery_compensation", "ctrlMel.mass", "ctrlMel.massThrust")
 
 

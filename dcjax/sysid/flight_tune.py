@@ -32,8 +32,7 @@ from dcjax.sysid.replay import (
 from dcjax.sysid.replaylog import load_replay_flight
 
 PENALTY = 100.0          # the constraint's weight, relative to the objective at the start
-# The firmware's limits on a free parameter's bounds: gains, integral limits and time
-# constants >= 0, leads within validation.MAX_LEAD_S, thrust counts within 16 bits.
+
 
 @dataclasses.dataclass(frozen=True)
 class FlightTuneSpec:
@@ -72,6 +71,7 @@ class TuneFlight:
 # ---- parameters ---------------------------------------------------------------------------------
 
 def parameter_value(ctrl, pname: str) -> float:
+    """A firmware controller's parameter, by its firmware name."""
     field, axis = type(ctrl).parameters[pname]
     value = getattr(ctrl, field)
     return float(value if axis is None else value[axis])
@@ -153,6 +153,7 @@ def plants_of(replay: ReplaySpec) -> list[tuple[str, object]]:
 
 
 def with_mixer_delay(vehicle, added: float):
+    """The plant with `added` s more Δ_η (the margin's what-if)."""
     return dataclasses.replace(vehicle, mixer_delay=vehicle.mixer_delay + added)
 
 
@@ -176,6 +177,8 @@ class Batch:
 
 def make_batch(flights: list[TuneFlight], plants: list, added: float, config,
                n_devices: int = 1) -> Batch:
+    """Every plant × flight as one row of the loss's batch, the delayed twin with `added` s
+    more Δ_η, padded to a multiple of `n_devices`."""
     pairs = [(p, f) for _, p in plants for f in flights]
     size = runner.padded_size(len(pairs), n_devices)
     steps = int(round(config.duration / config.dt))
@@ -228,6 +231,7 @@ def make_loss(spec: FlightTuneSpec, config):
 
 
 def batch_args(batch: Batch) -> tuple:
+    """A `Batch` as the loss's data arguments, in order."""
     return (batch.vehicles, batch.delayed, batch.ctrls, batch.tracks, batch.index, batch.weight,
             batch.setpoint, batch.mask, batch.row_weight)
 
