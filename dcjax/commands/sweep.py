@@ -2,8 +2,8 @@
 
 A config names vehicles, controllers, trajectory families and axes (SI units). Grid axes form
 a cartesian product; random axes are sampled with a seeded generator; both combine. Rows are
-enumerated vehicle → trajectory → controller → point, and cut into fixed-size chunks that never
-mix vehicles (a vehicle's loop rates are its static structure). Each chunk runs as one compiled
+enumerated and chunked by `dcjax.sim.sweep_grid` (chunks never mix vehicles, whose loop rates
+are their static structure), which also builds each chunk's batch. Each chunk runs as one compiled
 call — padded to the full chunk size, so every chunk of a vehicle reuses one executable — and is
 written to `chunks/` atomically as it finishes; `--resume` skips finished chunks. Several
 processes started with `jax.distributed` split the chunks between them (see `run_sweep`).
@@ -44,33 +44,14 @@ from dcjax.commands.outputs import (
 from dcjax.commands.sizing import DEFAULT_MAX_MEMORY_GB, check_size, forward_size, grid_rollouts
 from dcjax.commands.vehicle_file import vehicle_toml
 from dcjax.errors import DcjaxError, check_choice, check_keys
-from dcjax.model.controllers import controller, known_compensation
 from dcjax.model.trajectory import Trajectory, peak_thrust_to_weight
-from dcjax.model.vehicle import Vehicle, scale_delays
+from dcjax.model.vehicle import Vehicle
 from dcjax.sim import runner
 from dcjax.sim.api import batch_summary
-from dcjax.sim.clock import SimConfig, capacities_for, loop_structure
+from dcjax.sim.clock import loop_structure
 from dcjax.sim.closed_loop import Metrics
+from dcjax.sim.sweep_grid import AXES, Chunk, SweepSpec, build_batch, plan_chunks, sweep_config
 
-# Axis name → (what it sets, unit, families it applies to or None for all).
-AXES = {
-    "delay_scale": ("plant", "", None),
-    "position_delay": ("plant", "s", None),
-    "mixer_delay": ("plant", "s", None),
-    "motor_gain": ("plant", "1/s", None),
-    "comp_lambda_f_xy": ("compensator", "1/s", None),
-    "comp_lambda_f_z": ("compensator", "1/s", None),
-    "comp_delta_f": ("compensator", "s", None),
-    "comp_lambda_eta": ("compensator", "1/s", None),
-    "comp_delta_eta": ("compensator", "s", None),
-    "radius": ("trajectory", "m", ("circle",)),
-    "width": ("trajectory", "m", ("figure8",)),
-    "height": ("trajectory", "m", ("figure8",)),
-    "period": ("trajectory", "s", None),
-    "altitude": ("trajectory", "m", None),
-    "size_scale": ("trajectory", "", None),
-    "speed_scale": ("trajectory", "", None),
-}
 POSITIVE_AXES = {"delay_scale", "motor_gain", "comp_lambda_f_xy", "comp_lambda_f_z",
                  "comp_lambda_eta", "radius", "width", "period", "size_scale", "speed_scale"}
 TOP_KEYS = {"name", "vehicles", "controllers", "trajectories", "seed", "compensators",
@@ -78,31 +59,6 @@ TOP_KEYS = {"name", "vehicles", "controllers", "trajectories", "seed", "compensa
 PLANT_COLUMNS = ("plant_mass", "plant_position_delay", "plant_mixer_delay", "plant_motor_gain")
 RESULT_COLUMNS = ("rmse_m", "max_err_m", "diverged", "diverged_at_s")
 DEFAULT_CHUNK = 1024
-
-
-@dataclasses.dataclass(frozen=True)
-class SweepSpec:
-    """A parsed, validated sweep config."""
-
-    name: str
-    vehicles: tuple             # labels, as written in the config (preset names or files)
-    vehicle_of: dict            # label → Vehicle
-    controllers: tuple
-    trajectories: tuple         # PathSpec per entry
-    axes: tuple                 # swept axis names, in column order
-    points: dict                # axis → (P,) values; every point is one combination
-    compensators: str           # "known" or "nominal"
-    config: SimConfig
-    chunk_size: int
-    raw: dict
-
-    @property
-    def n_points(self) -> int:
-        return len(next(iter(self.points.values()))) if self.points else 1
-
-    @property
-    def n_rollouts(self) -> int:
-        return len(self.vehicles) * len(self.trajectories) * len(self.controllers) * self.n_points
 
 
 def parse_sweep(raw: dict, name: str = "sweep", config_dir: str = ".",
@@ -162,24 +118,11 @@ def parse_sweep(raw: dict, name: str = "sweep", config_dir: str = ".",
         if np.any(values < 0):
             raise DcjaxError(f"axis {axis!r} must be >= 0 {AXES[axis][1]}, got "
                              f"{float(values.min()):g}")
-    config = _sim_config(vehicle_of, points, sim)
+    config = sweep_config(vehicle_of, points, sim)
     return SweepSpec(name=parse_name(raw, name), vehicles=tuple(vehicle_of),
                      vehicle_of=vehicle_of, controllers=controllers, trajectories=trajectories,
                      axes=tuple(points), points=points, compensators=compensators,
                      config=config, chunk_size=chunk, raw=raw)
-
-
-def _sim_config(vehicle_of, points, config: SimConfig) -> SimConfig:
-    """SimConfig with ring buffers sized for the longest delay in the sweep (static: one value
-    for the whole sweep, so it never recompiles between chunks)."""
-    scale = float(np.max(points.get("delay_scale", [1.0])))
-    for veh in vehicle_of.values():
-        longest = scale_delays(dataclasses.replace(veh, **{
-            k: float(np.max(points.get(k, [float(getattr(veh, k))])))
-            for k in ("position_delay", "mixer_delay")}), scale)
-        config = capacities_for(veh, config, float(longest.position_delay),
-                                float(longest.mixer_delay))
-    return config
 
 
 def load_sweep(path: str, max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> SweepSpec:
@@ -187,79 +130,6 @@ def load_sweep(path: str, max_memory_gb: float = DEFAULT_MAX_MEMORY_GB) -> Sweep
     return parse_sweep(read_toml(path, "sweep"), name=config_name(path),
                        config_dir=os.path.dirname(os.path.abspath(path)),
                        max_memory_gb=max_memory_gb)
-
-
-@dataclasses.dataclass(frozen=True)
-class Chunk:
-    index: int
-    vehicle: str
-    start: int          # first global row
-    stop: int
-
-
-def plan_chunks(spec: SweepSpec, n_devices: int = 1) -> list[Chunk]:
-    """Fixed chunks (a multiple of the device count) that never cross a vehicle boundary; the
-    runner pads the last (or only, shorter) chunk of a vehicle to the same size."""
-    size = runner.padded_size(min(spec.chunk_size, spec.n_rollouts // len(spec.vehicles)),
-                              n_devices)
-    per_vehicle = spec.n_rollouts // len(spec.vehicles)
-    chunks = []
-    for k, vname in enumerate(spec.vehicles):
-        for start in range(k * per_vehicle, (k + 1) * per_vehicle, size):
-            chunks.append(Chunk(len(chunks), vname, start, min(start + size,
-                                                               (k + 1) * per_vehicle)))
-    return chunks
-
-
-def row_labels(spec: SweepSpec, rows: np.ndarray):
-    """(trajectory, controller, point index) of global rows of one vehicle."""
-    per_vehicle = spec.n_rollouts // len(spec.vehicles)
-    local = rows % per_vehicle
-    n_c, n_p = len(spec.controllers), spec.n_points
-    return local // (n_c * n_p), (local // n_p) % n_c, local % n_p
-
-
-def build_batch(spec: SweepSpec, vname: str, rows: np.ndarray):
-    """The (Vehicle, Controller, Trajectory) batch for global rows of one vehicle, plus the
-    effective plant values per row (for the CSV)."""
-    dtype = spec.config.jnp_dtype
-    traj_idx, ctrl_idx, point_idx = row_labels(spec, rows)
-    pts = {a: v[point_idx] for a, v in spec.points.items()}
-    n = len(rows)
-    base = jax.tree.map(lambda x: np.asarray(x, dtype), spec.vehicle_of[vname])
-    swept = {k: pts.get(k, np.full(n, float(getattr(base, k))))
-             for k in ("position_delay", "mixer_delay", "motor_gain")}
-    vehicles = scale_delays(dataclasses.replace(runner.broadcast_rows(base, n), **swept),
-                            pts.get("delay_scale", np.ones(n)))
-    plant = {k: getattr(vehicles, k) for k in swept}
-    plant["mass"] = vehicles.mass           # not swept, but a vehicle file's rows must say it
-
-    nominal = [controller(c, base, dtype=dtype) for c in spec.controllers]
-    ctrls = jax.tree.map(lambda *xs: np.stack(xs)[ctrl_idx], *nominal)
-    if spec.compensators == "known":
-        ctrls = jax.tree.map(np.asarray, jax.vmap(known_compensation)(ctrls, vehicles))
-    overrides = {}
-    if "comp_lambda_f_xy" in pts or "comp_lambda_f_z" in pts:
-        lam = np.array(ctrls.comp_lambda_f)
-        lam[:, 0] = pts.get("comp_lambda_f_xy", lam[:, 0])
-        lam[:, 1] = pts.get("comp_lambda_f_z", lam[:, 1])
-        overrides["comp_lambda_f"] = lam
-    for axis in ("comp_delta_f", "comp_lambda_eta", "comp_delta_eta"):
-        if axis in pts:
-            overrides[axis] = pts[axis]
-    ctrls = dataclasses.replace(ctrls, **overrides)
-
-    leaves = {k: np.zeros((n,) + s) for k, s in (("center", (3,)), ("amplitude", (3,)),
-                                                  ("omega", (3,)), ("phase", (3,)),
-                                                  ("yaw", (4,)))}
-    for f, path in enumerate(spec.trajectories):
-        sel = traj_idx == f
-        fam = path.leaves(**{a: v[sel] for a, v in pts.items() if AXES[a][0] == "trajectory"})
-        for k in leaves:
-            leaves[k][sel] = fam[k]
-    trajs = Trajectory(**leaves)
-    cast = lambda tree: jax.tree.map(lambda x: np.asarray(x, dtype), tree)  # noqa: E731
-    return (cast(vehicles), cast(ctrls), cast(trajs)), plant, (traj_idx, ctrl_idx, point_idx)
 
 
 def _csv_rows(spec, vname, rows, plant, labels, metrics):

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 import dcjax
-from dcjax.commands.sweep import load_sweep, parse_sweep, plan_chunks, run_sweep
+from dcjax.commands.sweep import load_sweep, parse_sweep, run_sweep
+from dcjax.sim.sweep_grid import plan_chunks
 from dcjax.errors import DcjaxError
 from dcjax.model.controllers import controller, known_compensation
 from dcjax.sim.clock import SimConfig
