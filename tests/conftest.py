@@ -12,18 +12,33 @@
   tests jit themselves: dcjax's own programs ask for it (`runner.compiler_options`, faster
   to build and to run); it builds a rollout program in ~60 % of the time (2.8 s against
   4.6-5.0 s for a 2 s Crazyflie Comb. DC batch at -O0, paired, the same RMSE to 16 digits),
-  and the suite ran in 199 s instead of 360 s with it.
+  and the suite ran in 199 s instead of 360 s with it; where the jaxlib has it.
 - One persistent compilation cache for the whole run, shared with the CLI subprocesses that
   some tests start (through DCJAX_CACHE_DIR): a program compiled once — the same rollout for
   the same config and shapes, wherever it is built — is not compiled again within the run.
 """
 
 import os
+import subprocess
+import sys
 import tempfile
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2 "
-                      "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true "
-                      "--xla_cpu_use_fusion_emitters=false")
+FLAGS = ("--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0 "
+         "--xla_llvm_disable_expensive_passes=true")
+# Known to some jaxlibs only (a newer one removed it, an older one lacks it): an XLA flag the
+# jaxlib does not know aborts the process, so it is asked of a child process first.
+OPTIONAL_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+
+
+def _known(flag: str) -> bool:
+    probe = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"],
+                           env={**os.environ, "XLA_FLAGS": flag}, capture_output=True,
+                           timeout=120)
+    return probe.returncode == 0
+
+
+if "XLA_FLAGS" not in os.environ:   # the pytest process; its workers inherit the result
+    os.environ["XLA_FLAGS"] = " ".join([FLAGS, *(f for f in OPTIONAL_FLAGS if _known(f))])
 # Made once by the pytest process, which removes it at the end; its xdist workers and their
 # subprocesses inherit it.
 _OWNS_CACHE = "DCJAX_CACHE_DIR" not in os.environ
