@@ -309,9 +309,11 @@ def observed_position_velocity(traj, t, body: RigidBodyState):
 
 def led_observation(ctrl, traj, t, body: RigidBodyState, prev_vel, dt_pos):
     """What a firmware position loop reads: the observed position and velocity, predicted
-    forward by its position lead (`firmware_leads.led_measurement`; unchanged at 0)."""
+    forward by its position lead (`firmware_leads.led_measurement`; unchanged at 0), and the
+    observed velocity (the lead's memory for the next tick)."""
     pos, vel = observed_position_velocity(traj, t, body)
-    return led_measurement(pos, vel, prev_vel, ctrl.position_lead, dt_pos)
+    led_pos, led_vel = led_measurement(pos, vel, prev_vel, ctrl.position_lead, dt_pos)
+    return led_pos, led_vel, vel
 
 
 def firmware_motors(vehicle, ctrl, thrust, torques, lead_state, consts, dt_mix):
@@ -327,18 +329,19 @@ class FirmwareLaw:
     """The Crazyflie firmware's PID cascade (`dcjax.model.crazyflie_pid`).
 
     packet (position → attitude, through Δ_f): roll°, legacy pitch°, thrust counts, yaw_d°;
-    command (attitude → rate loop): desired rates (deg/s, legacy pitch) and thrust counts."""
+    command (attitude → rate loop): desired rates (deg/s, legacy pitch) and thrust counts.
+    Position state: the loop's PIDs and the velocity it read last (its position lead's
+    memory); mixer state: the mixer lead's (`firmware_leads.MixerLeadState`)."""
 
     @staticmethod
     def position(vehicle, ctrl, traj, t, body, state, dt_pos):
         ref = evaluate(traj, t)
         loop_state, prev_vel = state
-        pos, vel = led_observation(ctrl, traj, t, body, prev_vel, dt_pos)
+        pos, vel, seen = led_observation(ctrl, traj, t, body, prev_vel, dt_pos)
         out, loop_state = position_velocity(ctrl, ref.pos, pos, vel,
                                             euler_degrees(body.quat)[2], loop_state,
                                             1.0 / dt_pos)
-        return (jnp.concatenate([out, (ref.yaw * DEG)[None]]),
-                (loop_state, observed_position_velocity(traj, t, body)[1]))
+        return jnp.concatenate([out, (ref.yaw * DEG)[None]]), (loop_state, seen)
 
     @staticmethod
     def attitude(ctrl, packet, body, state, dt_att):
@@ -363,14 +366,15 @@ class MellingerLaw:
     setpoint and the estimate, sampled at the position rate (the onboard estimate of position
     and velocity moves at about that rate): setpoint position, velocity, acceleration (m, m/s,
     m/s², world), the estimate's position and velocity, and yaw_d°; command (attitude tick →
-    mixer): thrust counts and the (roll, pitch, yaw) commands, counts."""
+    mixer): thrust counts and the (roll, pitch, yaw) commands, counts. Position state: the
+    velocity read last (the position lead's memory); mixer state: the mixer lead's."""
 
     @staticmethod
     def position(vehicle, ctrl, traj, t, body, state, dt_pos):
         ref = evaluate(traj, t)
-        pos, vel = led_observation(ctrl, traj, t, body, state, dt_pos)
+        pos, vel, seen = led_observation(ctrl, traj, t, body, state, dt_pos)
         packet = jnp.concatenate([ref.pos, ref.vel, ref.acc, pos, vel, (ref.yaw * DEG)[None]])
-        return packet, observed_position_velocity(traj, t, body)[1]
+        return packet, seen
 
     @staticmethod
     def attitude(ctrl, packet, body, state, dt_att):
