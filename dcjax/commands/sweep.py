@@ -170,15 +170,18 @@ def spec_fingerprint(spec: SweepSpec, chunks) -> str:
 
 
 class _CompileCounter:
-    """Counts XLA backend compilations while active (JAX's monitoring events)."""
+    """Counts XLA backend compilations of the rollout programs while active (JAX's monitoring
+    events name the function compiled; the small helper programs a process compiles once, the
+    first time it reshards or converts a batch, are not the sweep's)."""
 
     def __init__(self):
         self.count = 0
         self.active = False
         jax.monitoring.register_event_duration_secs_listener(self._on_event)
 
-    def _on_event(self, name, _duration, **_kw):
-        if self.active and name == "/jax/core/compile/backend_compile_duration":
+    def _on_event(self, name, _duration, **kw):
+        if (self.active and name == "/jax/core/compile/backend_compile_duration"
+                and kw.get("fun_name", "jit(rollout").startswith("jit(rollout")):
             self.count += 1
 
 
