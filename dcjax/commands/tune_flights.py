@@ -234,8 +234,14 @@ def tune_vehicle(spec: FlightTuneSpec, progress: bool = True, devices=None,
             f"{len(flights)} flights x {len(plants)} plants, margin floor: RMSE grows at most "
             f"{(spec.growth - 1) * 100:g} % at +{spec.floor_s * 1e3:g} ms of Δ_η")
     default_scores = score(flights, plants, flown_all, grid, spec.growth, config)
-    scale = float(np.mean([default_scores[f.log][label]["rmse_m"] or np.nan
-                           for f in train for label, _ in plants]))
+    # the penalty's unit: the flown RMSE over the training rows that fly (a NaN here would make
+    # every loss NaN, every step skipped, and the floor look unmeetable)
+    flying = [default_scores[f.log][label]["rmse_m"] for f in train for label, _ in plants
+              if default_scores[f.log][label]["rmse_m"] is not None]
+    if not flying:
+        raise DcjaxError(f"every training flight diverges at the flown gains on every plant of "
+                         f"{spec.replay.name!r}: nothing to tune from")
+    scale = float(np.mean(flying))
     step = compile_step(spec, config, devices)
 
     def solve(floor: float, theta0, iterations: int) -> dict:
