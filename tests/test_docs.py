@@ -113,3 +113,41 @@ def test_no_rendered_api_row_takes_another_field_for_its_type():
                                                          and annotation.islower()):
                     bad.append(f"{path}: {item.name} ({annotation})")
     assert not bad, bad
+
+
+def _documented(obj, kind: str) -> set[str] | None:
+    """The names a Google-style docstring's `kind` section lists (None: no such section)."""
+    from griffe import Docstring
+
+    sections = [s for s in Docstring(obj.__doc__ or "").parse("google") if s.kind.value == kind]
+    if not sections:
+        return None
+    return {item.name.lstrip("*") for s in sections for item in s.value} if kind != "returns" \
+        else set()
+
+
+def test_every_public_function_documents_its_arguments_and_what_it_returns():
+    """Each public function has an Args section naming every parameter and a Returns section;
+    each public class an Attributes section naming every field."""
+    import dataclasses
+    import inspect
+
+    missing = []
+    for name in dcjax.__all__:
+        obj = getattr(dcjax, name)
+        if inspect.isclass(obj):
+            if issubclass(obj, Exception):
+                continue
+            fields = ({f.name for f in dataclasses.fields(obj)} if dataclasses.is_dataclass(obj)
+                      else set(getattr(obj, "_fields", ())))
+            listed = _documented(obj, "attributes") or set()
+            if fields - listed:
+                missing.append(f"{name}: attributes {sorted(fields - listed)}")
+        elif callable(obj):
+            params = set(inspect.signature(obj).parameters)
+            listed = _documented(obj, "parameters")
+            if params and (listed is None or params - listed):
+                missing.append(f"{name}: args {sorted(params - (listed or set()))}")
+            if _documented(obj, "returns") is None:
+                missing.append(f"{name}: no Returns")
+    assert not missing, missing

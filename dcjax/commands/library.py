@@ -81,9 +81,24 @@ def _precision(dtype: str):
 
 def replay(config, *, progress: bool = False, max_memory_gb: float | None = None) -> Result:
     """Re-fly logged flights with the vehicle's firmware controller (docs/replay.md), in
-    float64. Returns a `Result`: `.flights` (one record per flight: `ratio`, `replay_error_m`,
-    `predicted_z_offset_m`, `whatif`, ...), `.plants` with candidate plants; `.write(out_dir)`
-    writes replay.json, replay.md and the plots."""
+    float64.
+
+    Args:
+        config: a replay config: a TOML file's path, or a dict of its keys (`vehicle`, `logs`,
+            `controller`, `[whatif]`, ...; relative paths count from the file, or from the
+            current folder for a dict).
+        progress: show a progress bar on stderr.
+        max_memory_gb: refuse a batch whose estimated peak exceeds this (default 8).
+
+    Returns:
+        A `Result`: `.flights` (one record per flight: `log`, `ratio`, `replay_error_m`,
+        `predicted_z_offset_m`, `whatif`, ...), `.plants` with candidate plants;
+        `.write(out_dir)` writes replay.json, replay.md and the plots.
+
+    Raises:
+        DcjaxError: for a bad config key or value, a missing log, or a log the controller
+            contradicts (one message, naming the key or file).
+    """
     from dcjax.commands import replay as command
     from dcjax.commands.sizing import DEFAULT_MAX_MEMORY_GB
 
@@ -104,10 +119,21 @@ def replay(config, *, progress: bool = False, max_memory_gb: float | None = None
 
 def identify(config, *, progress: bool = False) -> Result:
     """Identify a vehicle's actuation delay, motor lag and thrust map from its logs
-    (docs/identify.md), in float64. Returns a `Result`: `.estimates`, `.per_log`,
-    `.train_nrmse`, ...; `.vehicle` is the identified `Vehicle` (None when the estimates make
-    no valid vehicle, `.plant_refused` says why); `.write(out_dir)` writes identify.json,
-    plant.toml and the plots."""
+    (docs/identify.md), in float64.
+
+    Args:
+        config: an identify config: a TOML file's path, or a dict of its keys (`logs`,
+            `format`, `model`, `base`, ...; relative paths as for `replay`).
+        progress: show progress on stderr.
+
+    Returns:
+        A `Result`: `.estimates`, `.per_log`, `.train_nrmse`, ...; `.vehicle` is the
+        identified `Vehicle` (None when the estimates make no valid vehicle, `.plant_refused`
+        says why); `.write(out_dir)` writes identify.json, plant.toml and the plots.
+
+    Raises:
+        DcjaxError: for a bad config key or value, or a log that cannot be read.
+    """
     from dcjax.commands import identify as command
 
     raw, name, folder = _config(config, "identify")
@@ -121,13 +147,26 @@ def identify(config, *, progress: bool = False) -> Result:
 
 
 def tune(config, *, progress: bool = False) -> Result:
-    """Tune by gradient descent (docs/tune.md). A config with `replay` tunes a real vehicle's
-    firmware gains and compensation stages through its replayed flights within a delay margin,
-    in float64: `.gains`, `.flights` (per flight and plant: RMSE and margin, flown and tuned),
-    `.held_out`, `.front`; `.write(out_dir)` writes tune.json, tune.md, gains.toml,
-    set_parameters.py and front.png. Otherwise it tunes the chapter's compensation in the
-    config's dtype: `.final_lead_times`, `.final_rmse_m`, `.history`, ...; `.write(out_dir)`
-    writes tune.json and convergence.png."""
+    """Tune by gradient descent (docs/tune.md).
+
+    Args:
+        config: a tune config: a TOML file's path, or a dict of its keys. With `replay` (a
+            replay config), it tunes a real vehicle's firmware gains and compensation stages
+            through its replayed flights within a delay margin, in float64; otherwise the
+            chapter's compensation (Λ_f, Δ_f, Λ_η, Δ_η) on simulated flights, in the config's
+            `dtype`.
+        progress: show a progress bar on stderr.
+
+    Returns:
+        A `Result`. Through flights: `.gains`, `.flights` (per flight and plant: RMSE and
+        margin, flown and tuned), `.held_out`, `.front`; `.write(out_dir)` writes tune.json,
+        tune.md, gains.toml, set_parameters.py and front.png. Otherwise:
+        `.final_lead_times`, `.final_rmse_m`, `.history`, ...; `.write(out_dir)` writes
+        tune.json and convergence.png.
+
+    Raises:
+        DcjaxError: for a bad config key or value, or a margin floor no solution meets.
+    """
     from dcjax.commands import tune as command
     from dcjax.commands import tune_flights
 
@@ -152,9 +191,22 @@ def tune(config, *, progress: bool = False) -> Result:
 
 def margin(config=None, *, progress: bool = False, **keys) -> Result:
     """Delay margins: how much more Δ_f, Δ_η or delay scale each controller tolerates within an
-    RMSE budget (docs/margin.md). `config`: a path or dict (None: the defaults); `keys`
-    override its keys (`vehicles=["crazyflie"]`, `margins=["mixer_delay"]`, ...). Returns a
-    `Result`: `.records`; `.write(out_dir)` writes margin.json, margin.md and margin.png."""
+    RMSE budget (docs/margin.md).
+
+    Args:
+        config: a margin config's path or dict (None: the defaults).
+        progress: show a progress bar on stderr.
+        **keys: config keys that override the config's (`vehicles=["crazyflie"]`,
+            `controllers=["comb_dc"]`, `margins=["mixer_delay"]`, ...).
+
+    Returns:
+        A `Result`: `.records` (one per vehicle × controller × margin × path: `value`, the
+        largest delay within the budget, and how it was found); `.write(out_dir)` writes
+        margin.json, margin.md and margin.png.
+
+    Raises:
+        DcjaxError: for an unknown key (with the closest match) or a bad value.
+    """
     from dcjax.commands import margin as command
 
     raw, name, folder = _config(config if config is not None else {}, "margin")
@@ -167,10 +219,22 @@ def margin(config=None, *, progress: bool = False, **keys) -> Result:
 
 def reproduce(*, duration: float = 10.0, delay_scales=(1, 2, 3, 4, 5, 6), vehicles=None,
               delay_read: str = "exact", progress: bool = False) -> Result:
-    """The chapter's experiment (docs/reproduce.md): 5 controllers × the vehicles (default the
-    two presets; `{label: Vehicle}` for others) × 2 paths, and the delay-scale study. Returns
-    a `Result`: `.records` (nominal), `.delay_scale`, `.claims` (verdicts, presets only) and
-    `.table` (Markdown); `.write(out_dir)` writes the command's files and figures."""
+    """The chapter's experiment (docs/reproduce.md): 5 controllers × the vehicles × 2 paths,
+    and the delay-scale study.
+
+    Args:
+        duration: each flight's length, s.
+        delay_scales: the factors the delay-scale study multiplies both delays by.
+        vehicles: `{label: Vehicle}` to fly (default the two presets).
+        delay_read: how a delay line reads between ticks: "exact" or "interpolate"
+            (`SimConfig.delay_read`).
+        progress: show a progress bar on stderr.
+
+    Returns:
+        A `Result`: `.records` (nominal flights: RMSE per controller, vehicle and path),
+        `.delay_scale`, `.claims` (the chapter's claims and their verdicts; presets only) and
+        `.table` (Markdown); `.write(out_dir)` writes the command's files and figures.
+    """
     from dcjax.commands import reproduce as command
     from dcjax.sim.clock import SimConfig
 
@@ -185,11 +249,26 @@ def reproduce(*, duration: float = 10.0, delay_scales=(1, 2, 3, 4, 5, 6), vehicl
 
 def sweep(config, *, progress: bool = False, chunk_size: int | None = None,
           max_memory_gb: float | None = None) -> Result:
-    """A parameter sweep (docs/sweep.md), in its config's dtype. Returns a `Result`: `.rows`
-    (one record per rollout, as results.csv has them: its axes, rmse_m, diverged, ...) and
-    `.meta` (the summary, timings, provenance); `.write(out_dir)` writes results.csv,
-    meta.json and the plots. The sweep runs in a scratch folder (its chunks are how it
-    resumes), removed once its rows are read."""
+    """A parameter sweep (docs/sweep.md), in its config's dtype.
+
+    The sweep runs in a scratch folder (its chunks are how it resumes), removed once its rows
+    are read.
+
+    Args:
+        config: a sweep config's path or dict (`vehicles`, `controllers`, `[grid]`,
+            `[random]`, ...).
+        progress: show a progress bar on stderr.
+        chunk_size: rollouts per compiled call (default: the config's `chunk_size`, 1024).
+        max_memory_gb: refuse a sweep whose estimated peak exceeds this (default 8).
+
+    Returns:
+        A `Result`: `.rows` (one record per rollout, as results.csv has them: its axes,
+        rmse_m, diverged, ...) and `.meta` (the summary, timings, provenance);
+        `.write(out_dir)` writes results.csv, meta.json and the plots.
+
+    Raises:
+        DcjaxError: for an unknown key (with the closest match) or a bad value.
+    """
     from dcjax.commands import sweep as command
     from dcjax.commands.sizing import DEFAULT_MAX_MEMORY_GB
 

@@ -78,9 +78,20 @@ def _file_params(path: str, seen: tuple = ()) -> dict:
 
 
 def load_vehicle(path: str, dtype=jnp.float32) -> Vehicle:
-    """A `Vehicle` from a vehicle file. Raises DcjaxError naming the file, the key and the value:
-    an unknown key (with the closest match), a missing base, a non-physical value, or loop rates
-    that are not whole multiples of each other and of the default 1 ms physics step."""
+    """Read a vehicle file (docs/vehicles.md).
+
+    Args:
+        path: the TOML file.
+        dtype: the leaves' dtype.
+
+    Returns:
+        The `Vehicle`, named after the file unless it names itself.
+
+    Raises:
+        DcjaxError: naming the file, the key and the value: an unknown key (with the closest
+            match), a missing base, a non-physical value, or loop rates that are not whole
+            multiples of each other and of the default 1 ms physics step.
+    """
     params = _file_params(path)
     try:
         if not isinstance(params.get("name"), str):
@@ -100,7 +111,15 @@ def _number(x, dtype) -> str:
 
 
 def vehicle_toml(vehicle: Vehicle) -> str:
-    """A complete vehicle file for `vehicle`: every key, with its unit and source as comments."""
+    """Write a vehicle as a vehicle file.
+
+    Args:
+        vehicle: an unbatched `Vehicle`.
+
+    Returns:
+        The TOML text: every key, with its unit and source as comments; `load_vehicle` reads
+        it back to the same values.
+    """
     dtype = np.dtype(np.asarray(vehicle.mass).dtype)
     lines = [f"# dcjax vehicle file: {vehicle.name} (SI units; keys are make_vehicle's keywords).",
              "# Add base = \"crazyflie\" and delete the keys you keep from the preset."]

@@ -80,6 +80,15 @@ class GainSet:
     """One gain set per vehicle (docs/model.md §4), shared by every controller using the same law.
 
     Rate-loop gains are multiples of the inertia J (per axis), so they scale with the airframe.
+
+    Attributes:
+        kp: position gain of (5.7)/(5.9), 1/s.
+        kv: velocity gain of (5.9), 1/s.
+        ki: position integral gain of (5.18) (Casc. PID only), 1/s³.
+        kq: attitude gain K_q of (5.8)/(5.19), 1/s.
+        k_omega_per_j: rate gain K_ω over J, 1/s.
+        ki_omega_per_j: rate integral gain over J (regulation attitude loops only), 1/s².
+        kd_omega_per_j: rate derivative gain over J (regulation attitude loops only).
     """
 
     kp: float = 2.0
@@ -103,9 +112,14 @@ def default_gains(vehicle: Vehicle) -> GainSet:
 
 
 def lead_times(ctrl: Controller):
-    """(τ_f,xy, τ_f,z) and τ_η in s, zero where the compensation is switched off.
+    """The lead times of the two predictions, zero where the compensation is switched off.
 
-    Also accepts a stacked batch of controllers (leading axis), for validation.
+    Args:
+        ctrl: a `Controller`, or a stacked batch of them (leading axis).
+
+    Returns:
+        (tau_f, tau_eta): tau_f = (τ_f,xy, τ_f,z) = 1/Λ_f + Δ_f of (5.14), shape (..., 2); and
+        tau_eta = 1/Λ_η + Δ_η of (5.17), shape (...); s.
     """
     tau_f = ctrl.pos_dc[..., None] * (1.0 / ctrl.comp_lambda_f + ctrl.comp_delta_f[..., None])
     tau_eta = ctrl.mixer_dc * (1.0 / ctrl.comp_lambda_eta + ctrl.comp_delta_eta)
@@ -170,31 +184,86 @@ def make_controller(vehicle: Vehicle, *, position_integral: bool, use_flatness: 
 
 
 def casc_pid(vehicle: Vehicle, **kw) -> Controller:
-    """Casc. PID: (5.18) + (5.15), regulation attitude (5.19), plain mixer (5.20)."""
+    """Casc. PID: (5.18) + (5.15), regulation attitude (5.19), plain mixer (5.20).
+
+    Args:
+        vehicle: the plant: its gain set (`GainSet`, docs/model.md §4), inertia and delays set
+            the gains and the compensator estimates.
+        **kw: `gains` (a `GainSet` replacing the vehicle's), `include_hold_delay` (count the
+            position loop's zero-order hold in Λ_f, default True), `force_rate_tau`,
+            `torque_rate_tau` (s; the rate filters of (5.14), (5.17)), `dtype`.
+
+    Returns:
+        The `Controller`, its compensator estimates equal to the vehicle's delays.
+    """
     return make_controller(vehicle, position_integral=True, use_flatness=False, pos_dc=False,
                            mixer_dc=False, **kw)
 
 
 def pos_dc(vehicle: Vehicle, **kw) -> Controller:
-    """Pos. DC: (5.9) + (5.14) + (5.15), regulation attitude (5.19), plain mixer (5.20)."""
+    """Pos. DC: (5.9) + (5.14) + (5.15), regulation attitude (5.19), plain mixer (5.20).
+
+    Args:
+        vehicle: the plant: its gain set (`GainSet`, docs/model.md §4), inertia and delays set
+            the gains and the compensator estimates.
+        **kw: `gains` (a `GainSet` replacing the vehicle's), `include_hold_delay` (count the
+            position loop's zero-order hold in Λ_f, default True), `force_rate_tau`,
+            `torque_rate_tau` (s; the rate filters of (5.14), (5.17)), `dtype`.
+
+    Returns:
+        The `Controller`, its compensator estimates equal to the vehicle's delays.
+    """
     return make_controller(vehicle, position_integral=False, use_flatness=False, pos_dc=True,
                            mixer_dc=False, **kw)
 
 
 def diff_flat(vehicle: Vehicle, **kw) -> Controller:
-    """Diff. Flat.: (5.9) + (5.15), flatness attitude (5.8) + (5.10), plain mixer (5.20)."""
+    """Diff. Flat.: (5.9) + (5.15), flatness attitude (5.8) + (5.10), plain mixer (5.20).
+
+    Args:
+        vehicle: the plant: its gain set (`GainSet`, docs/model.md §4), inertia and delays set
+            the gains and the compensator estimates.
+        **kw: `gains` (a `GainSet` replacing the vehicle's), `include_hold_delay` (count the
+            position loop's zero-order hold in Λ_f, default True), `force_rate_tau`,
+            `torque_rate_tau` (s; the rate filters of (5.14), (5.17)), `dtype`.
+
+    Returns:
+        The `Controller`, its compensator estimates equal to the vehicle's delays.
+    """
     return make_controller(vehicle, position_integral=False, use_flatness=True, pos_dc=False,
                            mixer_dc=False, **kw)
 
 
 def mixer_dc(vehicle: Vehicle, **kw) -> Controller:
-    """Mixer DC: (5.9) + (5.15), flatness attitude (5.8) + (5.10), compensated mixer (5.17)."""
+    """Mixer DC: (5.9) + (5.15), flatness attitude (5.8) + (5.10), compensated mixer (5.17).
+
+    Args:
+        vehicle: the plant: its gain set (`GainSet`, docs/model.md §4), inertia and delays set
+            the gains and the compensator estimates.
+        **kw: `gains` (a `GainSet` replacing the vehicle's), `include_hold_delay` (count the
+            position loop's zero-order hold in Λ_f, default True), `force_rate_tau`,
+            `torque_rate_tau` (s; the rate filters of (5.14), (5.17)), `dtype`.
+
+    Returns:
+        The `Controller`, its compensator estimates equal to the vehicle's delays.
+    """
     return make_controller(vehicle, position_integral=False, use_flatness=True, pos_dc=False,
                            mixer_dc=True, **kw)
 
 
 def comb_dc(vehicle: Vehicle, **kw) -> Controller:
-    """Comb. DC: (5.9) + (5.14) + (5.15), flatness attitude (5.8) + (5.10), mixer (5.17)."""
+    """Comb. DC: (5.9) + (5.14) + (5.15), flatness attitude (5.8) + (5.10), mixer (5.17).
+
+    Args:
+        vehicle: the plant: its gain set (`GainSet`, docs/model.md §4), inertia and delays set
+            the gains and the compensator estimates.
+        **kw: `gains` (a `GainSet` replacing the vehicle's), `include_hold_delay` (count the
+            position loop's zero-order hold in Λ_f, default True), `force_rate_tau`,
+            `torque_rate_tau` (s; the rate filters of (5.14), (5.17)), `dtype`.
+
+    Returns:
+        The `Controller`, its compensator estimates equal to the vehicle's delays.
+    """
     return make_controller(vehicle, position_integral=False, use_flatness=True, pos_dc=True,
                            mixer_dc=True, **kw)
 
@@ -204,7 +273,19 @@ CONSTRUCTORS = {"casc_pid": casc_pid, "pos_dc": pos_dc, "diff_flat": diff_flat,
 
 
 def controller(name: str, vehicle: Vehicle, **kw) -> Controller:
-    """Look a controller constructor up by its name in `CONTROLLER_NAMES`."""
+    """One of the five controllers by name.
+
+    Args:
+        name: one of `CONTROLLER_NAMES` (casc_pid, pos_dc, diff_flat, mixer_dc, comb_dc).
+        vehicle: the plant (as for `comb_dc`).
+        **kw: as for `comb_dc`.
+
+    Returns:
+        The `Controller`.
+
+    Raises:
+        DcjaxError: for an unknown name, with the closest match.
+    """
     from dcjax.errors import check_choice
 
     return CONSTRUCTORS[check_choice("controller", name, CONTROLLER_NAMES)](vehicle, **kw)

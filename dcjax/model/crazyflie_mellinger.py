@@ -136,8 +136,20 @@ FIRMWARE_DEFAULTS = {
 
 
 def crazyflie_mellinger(dtype=jnp.float32, **overrides) -> CrazyflieMellinger:
-    """The firmware's defaults (`FIRMWARE_DEFAULTS`, docs/model.md §4c), with fields replaced by
-    `overrides` (field names: `kp_xy=0.5`; by firmware names, `dcjax.with_parameters`)."""
+    """The Crazyflie firmware's Mellinger controller at its defaults (`FIRMWARE_DEFAULTS`,
+    docs/model.md §4c).
+
+    Args:
+        dtype: the leaves' dtype.
+        **overrides: fields to replace, by field name (`kp_xy=0.5`; by firmware parameter
+            name, `dcjax.with_parameters`).
+
+    Returns:
+        The `CrazyflieMellinger`.
+
+    Raises:
+        DcjaxError: for an unknown field, naming the fields.
+    """
     return firmware_defaults(CrazyflieMellinger, FIRMWARE_DEFAULTS, dtype, overrides)
 
 

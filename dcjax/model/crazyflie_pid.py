@@ -181,7 +181,20 @@ FIRMWARE_DEFAULTS = {
 
 
 def crazyflie_pid(dtype=jnp.float32, **overrides) -> CrazyfliePid:
-    """The firmware's defaults, with fields replaced by `overrides` (field names)."""
+    """The Crazyflie firmware's PID cascade at its defaults (`FIRMWARE_DEFAULTS`,
+    docs/model.md §4b).
+
+    Args:
+        dtype: the leaves' dtype.
+        **overrides: fields to replace, by field name (`pos_kp=[2.5, 2.5, 2.0]`; by firmware
+            parameter name, `dcjax.with_parameters`).
+
+    Returns:
+        The `CrazyfliePid`.
+
+    Raises:
+        DcjaxError: for an unknown field, naming the fields.
+    """
     return firmware_defaults(CrazyfliePid, FIRMWARE_DEFAULTS, dtype, overrides)
 
 
@@ -207,10 +220,20 @@ def check_parameter_name(cls, name: str, where: str = "") -> None:
 
 
 def with_parameters(ctrl, params: dict):
-    """ctrl, a firmware controller (`CrazyfliePid` or `CrazyflieMellinger`), with parameters set
-    by their firmware names ({"posCtlPid.xKp": 2.5, ...}, {"ctrlMel.kp_xy": 0.5, ...}: each
-    controller's `PARAMETERS`). An unknown name is refused with the closest match, a value that
-    is not a finite number with its name."""
+    """A firmware controller with parameters set by their firmware names.
+
+    Args:
+        ctrl: a `CrazyfliePid` or `CrazyflieMellinger`.
+        params: firmware name → value (`{"posCtlPid.xKp": 2.5}`, `{"ctrlMel.kp_xy": 0.5}`;
+            each controller's `PARAMETERS` lists its names).
+
+    Returns:
+        A copy of `ctrl` with those parameters set.
+
+    Raises:
+        DcjaxError: for an unknown name (with the closest match) or a value that is not a
+            finite number (with its name).
+    """
     table, controller = type(ctrl).parameters, type(ctrl).name
     fields = {}
     for name, value in params.items():

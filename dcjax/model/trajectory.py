@@ -65,7 +65,22 @@ jax.tree_util.register_dataclass(
 
 def make_trajectory(*, center, amplitude, omega, phase, yaw=(0.0, 0.0, 0.0, 0.0),
                     dtype=jnp.float32) -> Trajectory:
-    """Validated constructor; see `Trajectory` for meaning and units. Raises DcjaxError."""
+    """A validated `Trajectory` (its attributes say each leaf's meaning and units).
+
+    Args:
+        center: m, (3,).
+        amplitude: m, (3,).
+        omega: rad/s, (3,), each ≥ 0.
+        phase: rad, (3,).
+        yaw: (offset, amplitude, omega, phase) of ψ_d(t), (4,).
+        dtype: the leaves' dtype.
+
+    Returns:
+        The `Trajectory`.
+
+    Raises:
+        DcjaxError: naming the argument, its shape or value and what is allowed.
+    """
     center = check_shape("center", center, (3,))
     amplitude = check_shape("amplitude", amplitude, (3,))
     omega = check_shape("omega", omega, (3,))
@@ -78,7 +93,16 @@ def make_trajectory(*, center, amplitude, omega, phase, yaw=(0.0, 0.0, 0.0, 0.0)
 
 
 def hover(position=(0.0, 0.0, 1.0), yaw=0.0, dtype=jnp.float32) -> Trajectory:
-    """Hold a point, m, with a fixed yaw, rad."""
+    """Hold a point with a fixed yaw.
+
+    Args:
+        position: the point, m, world frame.
+        yaw: ψ_d, rad.
+        dtype: the leaves' dtype.
+
+    Returns:
+        The `Trajectory`.
+    """
     return make_trajectory(center=position, amplitude=(0.0, 0.0, 0.0), omega=(0.0, 0.0, 0.0),
                            phase=(0.0, 0.0, 0.0), yaw=(check_finite("yaw", yaw), 0.0, 0.0, 0.0),
                            dtype=dtype)
@@ -129,7 +153,18 @@ def family_leaves(family: str, size_scale=1.0, speed_scale=1.0, **overrides) -> 
 
 
 def circle(radius=1.0, period=2.6, altitude=1.0, dtype=jnp.float32) -> Trajectory:
-    """Horizontal circle of radius m and period s at constant altitude m (constant thrust)."""
+    """Horizontal circle at constant altitude (constant thrust): p_d = (r cos ωt, r sin ωt, z0),
+    from (r, 0, z0), counter-clockwise.
+
+    Args:
+        radius: r, m.
+        period: 2π/ω, s.
+        altitude: z0, m.
+        dtype: the leaves' dtype.
+
+    Returns:
+        The `Trajectory`.
+    """
     check_positive("radius", radius, "m")
     check_positive("period", period, "s")
     check_finite("altitude", altitude)
@@ -139,7 +174,15 @@ def circle(radius=1.0, period=2.6, altitude=1.0, dtype=jnp.float32) -> Trajector
 def figure_eight(width=1.0, height=0.35, period=4.2, altitude=1.0, dtype=jnp.float32) -> Trajectory:
     """Figure-∞ with a vertical lobe: p_d = (A sin ωt, 0, z0 + B sin 2ωt) (thrust varies).
 
-    Args: width A, m; height B, m; period 2π/ω, s; altitude z0, m.
+    Args:
+        width: A, m.
+        height: B, m.
+        period: 2π/ω, s.
+        altitude: z0, m.
+        dtype: the leaves' dtype.
+
+    Returns:
+        The `Trajectory`.
     """
     check_positive("width", width, "m")
     check_nonnegative("height", height, "m")

@@ -69,7 +69,31 @@ def make_vehicle(*, mass, inertia, arm, kappa, thrust_to_weight, motor_gain, mix
                  position_delay, drag_coeff=0.0, flapping_moment=0.0, name="custom",
                  position_hz=100.0, attitude_hz=500.0, mixer_hz=500.0,
                  dtype=jnp.float32) -> Vehicle:
-    """Validated constructor; see `Vehicle` for meaning and units. Raises DcjaxError."""
+    """A validated `Vehicle` (the `Vehicle` attributes say each quantity's meaning).
+
+    Args:
+        mass: kg.
+        inertia: kg m², the diagonal (3,) or a diagonal (3, 3) matrix.
+        arm: m.
+        kappa: m.
+        thrust_to_weight: > 1.
+        motor_gain: λ_η, 1/s.
+        mixer_delay: Δ_η, s.
+        position_delay: Δ_f, s.
+        drag_coeff: N s/m.
+        flapping_moment: N m per m/s.
+        name: a label the outputs carry.
+        position_hz: the position loop's rate, Hz.
+        attitude_hz: the attitude loop's rate, Hz.
+        mixer_hz: the mixer's and rate loop's rate, Hz.
+        dtype: the leaves' dtype (`jnp.float32` or `jnp.float64`).
+
+    Returns:
+        The `Vehicle`.
+
+    Raises:
+        DcjaxError: naming the parameter, its value and what is allowed.
+    """
     for label, value in (("mass", mass), ("arm", arm), ("kappa", kappa),
                          ("thrust_to_weight", thrust_to_weight), ("motor_gain", motor_gain),
                          ("mixer_delay", mixer_delay), ("position_delay", position_delay),
@@ -157,12 +181,32 @@ PRESET_PARAMS = {
 
 
 def intel_aero(dtype=jnp.float32, **overrides) -> Vehicle:
-    """Intel Aero Ready-to-Fly (seed Table 5.1). arm and κ are our choices (docs/model.md §1)."""
+    """Intel Aero Ready-to-Fly (the chapter's Table 5.1). arm and κ are our choices
+    (docs/model.md §1).
+
+    Args:
+        dtype: the leaves' dtype.
+        **overrides: `make_vehicle` arguments that replace the preset's
+            (`intel_aero(mixer_delay=0.03)`).
+
+    Returns:
+        The `Vehicle`.
+    """
     return make_vehicle(dtype=dtype, **{**PRESET_PARAMS["intel_aero"], **overrides})
 
 
 def crazyflie(dtype=jnp.float32, **overrides) -> Vehicle:
-    """Crazyflie 2.0 (seed Table 5.1). arm is our choice, κ is Bitcraze's firmware value."""
+    """Crazyflie 2.0 (the chapter's Table 5.1). arm is our choice, κ is Bitcraze's firmware
+    value.
+
+    Args:
+        dtype: the leaves' dtype.
+        **overrides: `make_vehicle` arguments that replace the preset's
+            (`crazyflie(position_delay=0.03, motor_gain=10.0)`).
+
+    Returns:
+        The `Vehicle`.
+    """
     return make_vehicle(dtype=dtype, **{**PRESET_PARAMS["crazyflie"], **overrides})
 
 

@@ -39,8 +39,16 @@ def check_feasible(vehicle: Vehicle, traj: Trajectory, config: SimConfig,
 
 
 def batch_summary(metrics: Metrics) -> dict:
-    """Statistics of a batch that never average a diverged rollout in: counts, and the mean,
-    median and max RMSE over the rollouts that did not diverge (m)."""
+    """Statistics of a batch that never average a diverged rollout in.
+
+    Args:
+        metrics: the `Metrics` of a batch (`rollout_batch`'s result; any shape).
+
+    Returns:
+        A dict: `rollouts` and `diverged` (counts), and `mean_rmse_m`, `median_rmse_m`,
+        `p95_rmse_m`, `max_rmse_m` over the rollouts that did not diverge (m; None when every
+        rollout diverged).
+    """
     rmse = np.asarray(metrics.rmse, np.float64).ravel()
     ok = ~np.asarray(metrics.diverged).ravel()     # Metrics.diverged covers non-finite RMSE
     kept = rmse[ok]
@@ -117,6 +125,13 @@ def simulate_trace(vehicle: Vehicle, ctrl: Controller | CrazyfliePid | Crazyflie
                    strict_feasibility: bool = False) -> tuple[Metrics, Trace]:
     """Like `simulate`, also returning the `Trace`: the state, the reference and the motor
     thrusts after every physics step, NumPy arrays of (steps, ...), for plots.
+
+    Args:
+        vehicle: as for `simulate`.
+        ctrl: as for `simulate`.
+        traj: as for `simulate`.
+        config: as for `simulate`.
+        strict_feasibility: as for `simulate`.
 
     Returns:
         (`Metrics`, `Trace`).

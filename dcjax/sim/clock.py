@@ -216,9 +216,20 @@ def has_flapping_moment(vehicle) -> bool:
 
 
 def check_delays(vehicle, config: SimConfig) -> None:
-    """Refuse plant delays (possibly batched) that are negative, not finite, or beyond the ring
-    buffers' capacity (naming the SimConfig field to raise), and a flapping moment the config
-    would not fly."""
+    """Refuse plant delays that are negative, not finite, or beyond the ring buffers' capacity,
+    and a flapping moment the config would not fly.
+
+    Args:
+        vehicle: a `Vehicle`, or a stacked batch of them.
+        config: the `SimConfig` the vehicle would fly under.
+
+    Returns:
+        None; the check passed.
+
+    Raises:
+        DcjaxError: naming the delay, its value in s and in ticks, and the `SimConfig` field
+            to raise (with the least capacity that holds it).
+    """
     if has_flapping_moment(vehicle) and not config.flapping:
         moment = np.asarray(vehicle.flapping_moment, dtype=np.float64)
         raise DcjaxError(f"flapping_moment = {float(moment.flat[np.argmax(moment != 0)]):g} N m "

@@ -74,8 +74,11 @@ from dcjax.sim.clock import SimConfig, delays_in_ticks, loop_structure
 class Metrics:
     """Tracking metrics of one rollout (leaves gain a batch axis under vmap).
 
-    rmse: sqrt(mean_t |p - p_d|²), m; max_err: max_t |p - p_d|, m; diverged: error non-finite or
-    above the bound; diverged_at: first time it was, s (-1 when never).
+    Attributes:
+        rmse: sqrt(mean_t |p - p_d|²), m.
+        max_err: max_t |p - p_d|, m.
+        diverged: whether the error became non-finite or exceeded `SimConfig.divergence_bound`.
+        diverged_at: the first time it did, s (-1 when never).
     """
 
     rmse: jax.Array
@@ -91,9 +94,19 @@ jax.tree_util.register_dataclass(
 
 @dataclasses.dataclass(frozen=True)
 class Trace:
-    """A single rollout sampled after every physics step: t (N,), pos, pos_d, vel (N, 3),
-    quat (N, 4), omega_b (N, 3) body rates, eta (N, 4) rotor thrusts, u (N, 4) delayed rotor
-    commands, command (N, 4) the mixer's output (before Δ_η, what a flight log records)."""
+    """A single rollout sampled after every physics step (N steps).
+
+    Attributes:
+        t: time, s, (N,).
+        pos: position, m, world frame, (N, 3).
+        pos_d: the reference position p_d(t), m, (N, 3).
+        vel: velocity, m/s, world frame, (N, 3).
+        quat: attitude quaternion, scalar-first, body → world, (N, 4).
+        omega_b: body rates, rad/s, (N, 3).
+        eta: rotor thrusts, N, (N, 4).
+        u: the rotor commands after the mixer delay Δ_η, N, (N, 4).
+        command: the mixer's output before Δ_η (what a flight log records), N, (N, 4).
+    """
 
     t: jax.Array
     pos: jax.Array
@@ -545,6 +558,10 @@ def rollout(vehicle: Vehicle, ctrl: Controller, traj: Trajectory,
         ctrl: controller gains, switches and compensator estimates (a `Controller` pytree).
         traj: the reference (a `Trajectory` pytree).
         config: static settings (a hashable `SimConfig`).
+
+    Returns:
+        `Metrics` of JAX scalars (arrays with the batch axes under vmap). Nothing is
+        validated here: `simulate` checks the inputs first, `check_delays` the delays.
     """
     return _simulate(vehicle, ctrl, traj, config, record=False)[0]
 
@@ -553,8 +570,17 @@ def rollout_trace(vehicle: Vehicle, ctrl: Controller, traj: Trajectory,
                   config: SimConfig = SimConfig(), excitation=None) -> tuple[Metrics, Trace]:
     """Like `rollout`, also returning the trace sampled after every physics step.
 
-    excitation: optional (mixer ticks, 4) rotor thrusts (N) added to the mixer's output before
-    its clip, as a system-identification flight injects a test signal (`dcjax.sysid.synthetic`).
+    Args:
+        vehicle: the plant, including its true delays (a `Vehicle` pytree).
+        ctrl: controller gains, switches and compensator estimates.
+        traj: the reference (a `Trajectory` pytree).
+        config: static settings (a hashable `SimConfig`).
+        excitation: optional (mixer ticks, 4) rotor thrusts (N) added to the mixer's output
+            before its clip, as a system-identification flight injects a test signal
+            (`dcjax.sysid.synthetic`).
+
+    Returns:
+        (`Metrics`, `Trace`), JAX arrays; the trace has one row per physics step.
     """
     return _simulate(vehicle, ctrl, traj, config, record=True, excitation=excitation)
 
@@ -567,5 +593,13 @@ def rollout_positions(vehicle: Vehicle, ctrl, traj: Trajectory,
 
 
 def stack(items):
-    """Stack a list of same-structure pytrees along a new leading batch axis."""
+    """Stack same-structure pytrees along a new leading batch axis.
+
+    Args:
+        items: a sequence of pytrees (vehicles, controllers, trajectories) whose leaves have
+            equal shapes.
+
+    Returns:
+        One pytree of the same structure whose every leaf has a leading axis of len(items).
+    """
     return jax.tree.map(lambda *xs: jnp.stack(xs), *items)

@@ -46,10 +46,19 @@ def configure_jax(devices: int | None = None, cache: bool = True) -> None:
 
 def enable_compilation_cache(cache_dir: str | None = None) -> str:
     """Keep JAX's compiled programs on disk, so that a new process (a notebook after a kernel
-    restart, the next command) does not compile them again: `dcjax.enable_compilation_cache()`
-    once, before the first rollout. cache_dir: default `DCJAX_CACHE_DIR`, else
-    ~/.cache/dcjax/xla, the commands' own. Returns the folder. Process-wide JAX configuration:
-    call it from a notebook or script, never from a library module."""
+    restart, the next command) does not compile them again.
+
+    Call `dcjax.enable_compilation_cache()` once, before the first rollout. It sets
+    process-wide JAX configuration: call it from a notebook or script, never from a library
+    module.
+
+    Args:
+        cache_dir: the folder (default `DCJAX_CACHE_DIR`, else ~/.cache/dcjax/xla, the
+            commands' own).
+
+    Returns:
+        The folder.
+    """
     cache_dir = cache_dir or os.environ.get(
         "DCJAX_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "dcjax", "xla"))
     jax.config.update("jax_compilation_cache_dir", cache_dir)
