@@ -116,6 +116,14 @@ def test_cli_identify_then_evaluate_on_the_shipped_excerpts(tmp_path):
         assert result["train_rmse"][c] == pytest.approx(result["train_nrmse"][c] * sd, rel=1e-9)
     for name in ("plant.toml", "loss_surface.png", "per_log.png", "fit_test.png"):
         assert (out / name).stat().st_size > 0
+    # the Python function: the same fit, in float64 whatever JAX's global mode, nothing written
+    import dcjax
+
+    before = sorted(tmp_path.rglob("*"))
+    fitted = dcjax.identify(str(cfg))
+    assert sorted(tmp_path.rglob("*")) == before
+    assert fitted.estimates == pytest.approx(result["estimates"], rel=1e-9)
+    assert fitted.vehicle.mixer_delay.dtype == jnp.float64
     from dcjax.commands.vehicle_file import load_vehicle
     plant = load_vehicle(str(out / "plant.toml"), dtype=jnp.float64)
     assert float(plant.mixer_delay) == pytest.approx(result["estimates"]["mixer_delay"])

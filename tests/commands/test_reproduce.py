@@ -23,6 +23,22 @@ def test_reproduce_writes_every_output(reproduced):
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
 
 
+def test_the_python_function_returns_what_the_command_writes(reproduced, tmp_path,
+                                                             monkeypatch):
+    """`dcjax.reproduce`: the command's records, delay-scale study and table as data, and
+    nothing written."""
+    import dcjax
+
+    monkeypatch.chdir(tmp_path)
+    result = dcjax.reproduce(delay_scales=(1, 3, 6))
+    assert list(tmp_path.iterdir()) == []
+    for name, data in (("results.json", result.records), ("delay_scale.json",
+                                                          result.delay_scale)):
+        assert json.loads(json.dumps(data)) == \
+            json.loads((reproduced / name).read_text())["records"], name
+    assert result.table + "\n" == (reproduced / "table.md").read_text()
+
+
 def test_results_schema_and_coverage(reproduced):
     records = json.loads((reproduced / "results.json").read_text())["records"]
     keys = {(r["vehicle"], r["trajectory"], r["controller"]) for r in records}

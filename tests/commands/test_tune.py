@@ -33,7 +33,7 @@ FD_STEP = 1e-4
 SPLIT_RTOL = 1e-9
 
 
-def _small(**over):
+def _small_raw(**over) -> dict:
     raw = {"vehicle": "crazyflie", "controller": "comb_dc", "duration": 1.0, "dtype": "float64",
            "train": {"trajectories": [{"family": "figure8", "width": 0.6, "height": 0.2,
                                        "period": 3.0},
@@ -41,7 +41,11 @@ def _small(**over):
            "test": {"trajectories": [{"family": "circle", "radius": 0.4, "period": 3.0}]},
            "optimizer": {"iterations": 12, "learning_rate": 0.1}}
     raw.update(over)
-    return parse_tune(raw)
+    return raw
+
+
+def _small(**over):
+    return parse_tune(_small_raw(**over))
 
 
 @functools.lru_cache(maxsize=None)
@@ -101,10 +105,29 @@ def test_only_lead_times_matter():
 def lead_eta_tune(tmp_path_factory):
     """One free lead time (float32), tuned from a bad start with its state file: one compiled
     set of tune programs for the two tests below (tune_programs caches them per spec)."""
-    spec = _small(free=["lead_eta"], bounds={"lead_eta": {"low": 0.002, "high": 0.3}},
-                  dtype="float32", optimizer={"iterations": 15, "learning_rate": 0.2})
+    spec = _small(**LEAD_ETA_TUNE)
     state = str(tmp_path_factory.mktemp("tune") / "full.json")
     return spec, tune(spec, progress=False, state_path=state)
+
+
+LEAD_ETA_TUNE = dict(free=["lead_eta"], bounds={"lead_eta": {"low": 0.002, "high": 0.3}},
+                     dtype="float32", optimizer={"iterations": 15, "learning_rate": 0.2})
+
+
+def test_the_python_function_tunes_as_the_command_and_writes_only_when_asked(
+        lead_eta_tune, tmp_path, monkeypatch):
+    """`dcjax.tune(dict)`: the same iterates as the command's tune of the same config, nothing
+    written until `.write`, which writes the command's files."""
+    import dcjax
+
+    monkeypatch.chdir(tmp_path)
+    result = dcjax.tune(_small_raw(**LEAD_ETA_TUNE))
+    assert list(tmp_path.iterdir()) == []
+    _, full = lead_eta_tune
+    assert result.final_lead_times == full["final_lead_times"]
+    assert [h.loss_rmse_m for h in result.history] == [h["loss_rmse_m"] for h in full["history"]]
+    result.write(str(tmp_path / "out"))
+    assert {f.name for f in (tmp_path / "out").iterdir()} >= {"tune.json", "convergence.png"}
 
 
 def test_tuning_reduces_loss_from_a_bad_start_and_matches_grid_optimum(lead_eta_tune):
