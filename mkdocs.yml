@@ -51,6 +51,8 @@ plugins:
           paths: [.]
           options:
             docstring_style: google
+            docstring_options:
+              warn_missing_types: false   # array-like arguments carry their units in the text
             show_source: false
             show_root_heading: true
             show_root_full_path: false
