@@ -224,7 +224,7 @@ def reproduce(*, duration: float = 10.0, delay_scales=(1, 2, 3, 4, 5, 6), vehicl
 
     Args:
         duration: each flight's length, s.
-        delay_scales: the factors the delay-scale study multiplies both delays by.
+        delay_scales: the factors the delay-scale study multiplies Δ_f, Δ_η and 1/λ_η by.
         vehicles: `{label: Vehicle}` to fly (default the two presets).
         delay_read: how a delay line reads between ticks: "exact" or "interpolate"
             (`SimConfig.delay_read`).
