@@ -99,8 +99,11 @@ def test_vehicle_cli_shows_checks_and_refuses_with_one_error_line(tmp_path, caps
 
 
 def test_an_edited_vehicle_file_flies_in_a_sweep_and_a_tune(tmp_path):
-    """The chain: show a preset, edit mass, sweep it beside the preset, tune it."""
-    text = vehicle_toml(dcjax.crazyflie()).replace("mass = 0.033 ", "mass = 0.045 ")
+    """The chain: show a preset, edit mass and motor gain, sweep it beside the preset, tune it.
+    (Mass alone would not do: a controller built for the vehicle scales its force with the
+    mass, so the closed loop's error is the same to the last bit on some processors.)"""
+    text = vehicle_toml(dcjax.crazyflie()).replace("mass = 0.033 ", "mass = 0.045 ") \
+        .replace("motor_gain = 20.0 ", "motor_gain = 12.0 ")
     (tmp_path / "my.toml").write_text(text)
     raw = {"vehicles": ["my.toml", "crazyflie"], "controllers": ["diff_flat"],
            "trajectories": ["figure8"], "duration": 1.0, "grid": {"position_delay": [0.01]}}
@@ -112,7 +115,7 @@ def test_an_edited_vehicle_file_flies_in_a_sweep_and_a_tune(tmp_path):
         rows = {r["vehicle"]: r for r in csv.DictReader(f)}
     assert float(rows["my.toml"]["plant_mass"]) == pytest.approx(0.045)
     assert float(rows["crazyflie"]["plant_mass"]) == pytest.approx(0.033)
-    heavy = dcjax.crazyflie(mass=0.045)
+    heavy = dcjax.crazyflie(mass=0.045, motor_gain=12.0)
     m = dcjax.simulate(heavy, dcjax.diff_flat(heavy), dcjax.figure_eight(), SimConfig(duration=1.0))
     assert float(rows["my.toml"]["rmse_m"]) == pytest.approx(float(m.rmse), rel=1e-4)
     assert rows["my.toml"]["rmse_m"] != rows["crazyflie"]["rmse_m"]
