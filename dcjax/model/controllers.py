@@ -204,11 +204,8 @@ def pos_dc(vehicle: Vehicle, **kw) -> Controller:
     """Pos. DC: (5.9) + (5.14) + (5.15), regulation attitude (5.19), plain mixer (5.20).
 
     Args:
-        vehicle: the plant: its gain set (`GainSet`, docs/model.md §4), inertia and delays set
-            the gains and the compensator estimates.
-        **kw: `gains` (a `GainSet` replacing the vehicle's), `include_hold_delay` (count the
-            position loop's zero-order hold in Λ_f, default True), `force_rate_tau`,
-            `torque_rate_tau` (s; the rate filters of (5.14), (5.17)), `dtype`.
+        vehicle: as for `casc_pid`.
+        **kw: as for `casc_pid`.
 
     Returns:
         The `Controller`, its compensator estimates equal to the vehicle's delays.
@@ -221,11 +218,8 @@ def diff_flat(vehicle: Vehicle, **kw) -> Controller:
     """Diff. Flat.: (5.9) + (5.15), flatness attitude (5.8) + (5.10), plain mixer (5.20).
 
     Args:
-        vehicle: the plant: its gain set (`GainSet`, docs/model.md §4), inertia and delays set
-            the gains and the compensator estimates.
-        **kw: `gains` (a `GainSet` replacing the vehicle's), `include_hold_delay` (count the
-            position loop's zero-order hold in Λ_f, default True), `force_rate_tau`,
-            `torque_rate_tau` (s; the rate filters of (5.14), (5.17)), `dtype`.
+        vehicle: as for `casc_pid`.
+        **kw: as for `casc_pid`.
 
     Returns:
         The `Controller`, its compensator estimates equal to the vehicle's delays.
@@ -238,11 +232,8 @@ def mixer_dc(vehicle: Vehicle, **kw) -> Controller:
     """Mixer DC: (5.9) + (5.15), flatness attitude (5.8) + (5.10), compensated mixer (5.17).
 
     Args:
-        vehicle: the plant: its gain set (`GainSet`, docs/model.md §4), inertia and delays set
-            the gains and the compensator estimates.
-        **kw: `gains` (a `GainSet` replacing the vehicle's), `include_hold_delay` (count the
-            position loop's zero-order hold in Λ_f, default True), `force_rate_tau`,
-            `torque_rate_tau` (s; the rate filters of (5.14), (5.17)), `dtype`.
+        vehicle: as for `casc_pid`.
+        **kw: as for `casc_pid`.
 
     Returns:
         The `Controller`, its compensator estimates equal to the vehicle's delays.
@@ -255,11 +246,8 @@ def comb_dc(vehicle: Vehicle, **kw) -> Controller:
     """Comb. DC: (5.9) + (5.14) + (5.15), flatness attitude (5.8) + (5.10), mixer (5.17).
 
     Args:
-        vehicle: the plant: its gain set (`GainSet`, docs/model.md §4), inertia and delays set
-            the gains and the compensator estimates.
-        **kw: `gains` (a `GainSet` replacing the vehicle's), `include_hold_delay` (count the
-            position loop's zero-order hold in Λ_f, default True), `force_rate_tau`,
-            `torque_rate_tau` (s; the rate filters of (5.14), (5.17)), `dtype`.
+        vehicle: as for `casc_pid`.
+        **kw: as for `casc_pid`.
 
     Returns:
         The `Controller`, its compensator estimates equal to the vehicle's delays.
@@ -277,8 +265,8 @@ def controller(name: str, vehicle: Vehicle, **kw) -> Controller:
 
     Args:
         name: one of `CONTROLLER_NAMES` (casc_pid, pos_dc, diff_flat, mixer_dc, comb_dc).
-        vehicle: the plant (as for `comb_dc`).
-        **kw: as for `comb_dc`.
+        vehicle: the plant (as for `casc_pid`).
+        **kw: as for `casc_pid`.
 
     Returns:
         The `Controller`.
