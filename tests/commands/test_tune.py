@@ -101,17 +101,17 @@ def test_only_lead_times_matter():
     assert float(ra) == pytest.approx(float(rb), rel=SPLIT_RTOL)
 
 
+LEAD_ETA_TUNE = dict(free=["lead_eta"], bounds={"lead_eta": {"low": 0.002, "high": 0.3}},
+                     dtype="float32", optimizer={"iterations": 15, "learning_rate": 0.2})
+
+
 @pytest.fixture(scope="module")
 def lead_eta_tune(tmp_path_factory):
     """One free lead time (float32), tuned from a bad start with its state file: one compiled
-    set of tune programs for the two tests below (tune_programs caches them per spec)."""
+    set of tune programs for the tests below (tune_programs caches them per spec)."""
     spec = _small(**LEAD_ETA_TUNE)
     state = str(tmp_path_factory.mktemp("tune") / "full.json")
     return spec, tune(spec, progress=False, state_path=state)
-
-
-LEAD_ETA_TUNE = dict(free=["lead_eta"], bounds={"lead_eta": {"low": 0.002, "high": 0.3}},
-                     dtype="float32", optimizer={"iterations": 15, "learning_rate": 0.2})
 
 
 def test_the_python_function_tunes_as_the_command_and_writes_only_when_asked(
