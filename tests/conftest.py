@@ -61,24 +61,30 @@ def pytest_sessionfinish(session, exitstatus):
         shutil.rmtree(CACHE_DIR, ignore_errors=True)
 
 
-# The heaviest test files, heaviest first (seconds measured on 2 cores, summed per file): xdist
-# hands files to whichever worker is free in collection order, so starting with the longest
-# lets the two workers finish together (scheduled from the measured per-file times: 53 s apart in
-# alphabetical order, 1 s in this one). Files not listed follow in their usual order.
+# The heaviest test files, heaviest first (seconds on 2 cores, summed per file, measured
+# 2026-12-21): xdist hands files to whichever worker is free in collection order, so starting
+# with the longest lets the two workers finish together. Files not listed follow in their usual
+# order.
 HEAVIEST_FIRST = (
-    "commands/test_sweep.py",          # 80 s
-    "sim/test_baselines.py",           # 73
-    "sim/test_closed_loop.py",         # 71
-    "commands/test_tune.py",           # 70
-    "sysid/test_fit.py",               # 62
-    "commands/test_identify.py",       # 58
-    "sim/test_delays.py",              # 42
-    "model/test_crazyflie_pid.py",     # 40
-    "commands/test_replay.py",         # 20
+    "commands/test_tune_flights.py",   # 119 s
+    "commands/test_sweep.py",          # 84
+    "sysid/test_fit.py",               # 77
+    "sim/test_baselines.py",           # 76
+    "commands/test_tune.py",           # 67
+    "commands/test_identify.py",       # 66
+    "sim/test_closed_loop.py",         # 65
+    "commands/test_replay.py",         # 52
+    "sim/test_delays.py",              # 38
+    "test_examples.py",                # 38
     "commands/test_fuzz.py",           # 37
-    "commands/test_margin.py",         # 35
-    "commands/test_reproduce.py",      # 25
-    "sysid/test_logformats.py",        # 19
+    "commands/test_margin.py",         # 31
+    "commands/test_reproduce.py",      # 30
+    "test_miscompile_guard.py",        # 28
+    "model/test_crazyflie_pid.py",     # 26
+    "sim/test_runner.py",              # 25
+    "sim/test_validation.py",          # 19
+    "model/test_dynamics.py",          # 15
+    "sysid/test_logformats.py",        # 14
 )
 
 
