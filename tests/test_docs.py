@@ -122,8 +122,7 @@ def _documented(obj, kind: str) -> set[str] | None:
     sections = [s for s in Docstring(obj.__doc__ or "").parse("google") if s.kind.value == kind]
     if not sections:
         return None
-    return {item.name.lstrip("*") for s in sections for item in s.value} if kind != "returns" \
-        else set()
+    return {item.name.lstrip("*") for s in sections for item in s.value}
 
 
 def test_every_public_function_documents_its_arguments_and_what_it_returns():
@@ -138,8 +137,7 @@ def test_every_public_function_documents_its_arguments_and_what_it_returns():
         if inspect.isclass(obj):
             if issubclass(obj, Exception):
                 continue
-            fields = ({f.name for f in dataclasses.fields(obj)} if dataclasses.is_dataclass(obj)
-                      else set(getattr(obj, "_fields", ())))
+            fields = {f.name for f in dataclasses.fields(obj)}      # every public class is one
             listed = _documented(obj, "attributes") or set()
             if fields - listed:
                 missing.append(f"{name}: attributes {sorted(fields - listed)}")
