@@ -34,7 +34,7 @@ from dcjax.model.trajectory import Trajectory, circle, figure_eight, hover, make
 from dcjax.model.vehicle import Vehicle, crazyflie, intel_aero, make_vehicle
 from dcjax.sim.api import batch_summary, rollout_batch, simulate, simulate_trace
 from dcjax.sim.clock import SimConfig, check_delays
-from dcjax.sim.runner import enable_compilation_cache
+from dcjax.sim.runner import configure_jax, enable_compilation_cache
 from dcjax.sim.closed_loop import Metrics, Trace, rollout, rollout_trace, stack
 
 __version__ = "0.8.0"   # CHANGELOG.md names each release
@@ -47,5 +47,5 @@ __all__ = [
     "lead_times", "load_vehicle", "make_trajectory", "make_vehicle", "mixer_dc", "pos_dc",
     "rollout", "rollout_batch", "rollout_trace", "simulate", "simulate_trace", "stack",
     "vehicle_toml", "with_parameters", "replay", "identify", "tune", "margin", "reproduce", "sweep",
-    "enable_compilation_cache",
+    "configure_jax", "enable_compilation_cache",
 ]

@@ -320,7 +320,9 @@ def main(argv=None) -> int:
         return exc.code if isinstance(exc.code, int) else 2
     from dcjax.sim.runner import configure_jax
 
-    configure_jax(args.devices, cache=not args.no_cache)
+    with warnings.catch_warnings():     # called in-process again (tests): JAX has its devices
+        warnings.simplefilter("ignore")
+        configure_jax(args.devices, cache=not args.no_cache)
     from dcjax.errors import DcjaxError
 
     def _terminate(signum, _frame):
