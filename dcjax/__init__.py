@@ -12,7 +12,7 @@ Quick start::
     print(metrics.rmse)   # m
 """
 
-from dcjax.commands.library import identify, margin, replay, reproduce, sweep, tune
+from dcjax.commands.library import Result, identify, margin, replay, reproduce, sweep, tune
 from dcjax.commands.vehicle_file import load_vehicle, vehicle_toml
 from dcjax.errors import DcjaxError
 from dcjax.model.controllers import (
@@ -47,5 +47,5 @@ __all__ = [
     "lead_times", "load_vehicle", "make_trajectory", "make_vehicle", "mixer_dc", "pos_dc",
     "rollout", "rollout_batch", "rollout_trace", "simulate", "simulate_trace", "stack",
     "vehicle_toml", "with_parameters", "replay", "identify", "tune", "margin", "reproduce", "sweep",
-    "configure_jax", "enable_compilation_cache",
+    "configure_jax", "enable_compilation_cache", "Result",
 ]

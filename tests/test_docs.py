@@ -137,7 +137,8 @@ def test_every_public_function_documents_its_arguments_and_what_it_returns():
         if inspect.isclass(obj):
             if issubclass(obj, Exception):
                 continue
-            fields = {f.name for f in dataclasses.fields(obj)}      # every public class is one
+            fields = {f.name for f in dataclasses.fields(obj)         # every public class is one
+                      if not f.name.startswith("_")}
             listed = _documented(obj, "attributes") or set()
             if fields - listed:
                 missing.append(f"{name}: attributes {sorted(fields - listed)}")

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import functools
 import os
 import shutil
 import tempfile
@@ -43,10 +44,26 @@ class Record(dict):
         return value
 
 
+# The table a notebook shows first, by command (the first key present).
+HEADLINE_TABLES = {"sweep": ("rows",), "margin": ("records",), "reproduce": ("records",),
+                   "replay": ("flights",), "tune": ("flights", "history"),
+                   "identify": ("per_log",)}
+SHOWN_ROWS = 10
+
+
 @dataclasses.dataclass
 class Result:
-    """A command's outputs as data: `data` (the JSON record, as a `Record`), and `write`,
-    which writes the command's files into a folder (replacing it whole)."""
+    """A command's outputs as data.
+
+    Its fields read as attributes (`result.rows`, `result.meta`; `dir(result)` lists them);
+    `to_pandas()` gives its headline table as a DataFrame; `write(out_dir)` writes the command's
+    files into a folder (replacing it whole). In a notebook it shows as a short summary and the
+    table's first rows; it pickles.
+
+    Attributes:
+        command: the command's name ("sweep", "margin", ...).
+        data: the command's JSON record, as a `Record` (a dict whose keys read as attributes).
+    """
 
     command: str
     data: Record
@@ -57,12 +74,116 @@ class Result:
             raise AttributeError(key)
         return getattr(self.data, key)
 
+    def __dir__(self):
+        return sorted({"command", "data", "write", "to_pandas", "table", *self.data})
+
+    def __repr__(self):
+        fields = ", ".join(f"{k} {_size(v)}" for k, v in self.data.items()
+                           if isinstance(v, (list, dict)))
+        return f"<dcjax {self.command} result: {fields}>"
+
+    def table(self) -> list[dict]:
+        """The headline table's rows (a list of records: a sweep's rows, a margin's records,
+        a replay's flights, ...), [] when the command made none."""
+        for key in HEADLINE_TABLES.get(self.command, ()):
+            rows = self.data.get(key)
+            if isinstance(rows, list) and rows and isinstance(rows[0], dict):
+                return rows
+        return []
+
+    def _repr_markdown_(self):
+        rows = self.table()
+        head = f"**dcjax {self.command}**: " + ", ".join(
+            f"`{k}` {_size(v)}" for k, v in self.data.items() if isinstance(v, (list, dict)))
+        if not rows:
+            return head
+        columns = [k for k in rows[0] if not isinstance(rows[0][k], (dict, list))]
+        lines = ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
+        for row in rows[:SHOWN_ROWS]:
+            lines.append("| " + " | ".join(_cell(row.get(c)) for c in columns) + " |")
+        more = (f"\n\n{len(rows) - SHOWN_ROWS} more rows: `.to_pandas()` has them all"
+                if len(rows) > SHOWN_ROWS else "")
+        return head + "\n\n" + "\n".join(lines) + more
+
+    def to_pandas(self, key: str | None = None):
+        """The headline table (or the list of records under `key`) as a pandas DataFrame:
+        one column per scalar field, a missing number as NaN, and float32 results (a float32
+        sweep's or margin's) as float32 columns. Needs pandas (`pip install pandas`)."""
+        try:
+            import pandas as pd
+        except ImportError:
+            raise DcjaxError("to_pandas needs pandas: pip install pandas") from None
+        rows = self.table() if key is None else self.data.get(key)
+        if not isinstance(rows, list):
+            raise DcjaxError(f"to_pandas: {key!r} is not a list of records; lists: "
+                             f"{sorted(k for k, v in self.data.items() if isinstance(v, list))}")
+        frame = pd.DataFrame([{k: v for k, v in r.items() if not isinstance(v, (dict, list))}
+                              for r in rows])
+        float32 = self._dtype() == "float32"
+        for name in frame.columns:
+            values = list(frame[name])
+            numbers = all(v is None or (isinstance(v, (int, float)) and not isinstance(v, bool))
+                          for v in values)
+            if numbers and not all(isinstance(v, int) for v in values):
+                frame[name] = frame[name].astype("float32" if float32 else "float64")
+        return frame
+
+    def _dtype(self):
+        """The dtype the rollouts ran in, where the record says it (a sweep's sim_config)."""
+        for source in (self.data, self.data.get("meta", {}).get("sim_config", {}),
+                       self.data.get("sim_config") or {}, self.data.get("config") or {}):
+            if isinstance(source, dict) and isinstance(source.get("dtype"), str):
+                return source["dtype"]
+        return None
+
     def write(self, out_dir: str) -> str:
         """Write the command's output files into out_dir (the CLI's outputs); returns it."""
         from dcjax.commands.outputs import writable_folder
 
         self._writer(writable_folder(out_dir))
         return out_dir
+
+
+def _size(value) -> str:
+    if isinstance(value, list):
+        return f"[{len(value)} record{'s' * (len(value) != 1)}]"
+    return f"{{{len(value)} key{'s' * (len(value) != 1)}}}"
+
+
+def _cell(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return "" if value is None else str(value)
+
+
+def _staged(write, *args_and_out_dir) -> None:
+    """`write(*args, folder)` into a fresh folder that replaces out_dir whole once written."""
+    from dcjax.commands.outputs import replaced_folder
+
+    *args, out_dir = args_and_out_dir
+    with replaced_folder(out_dir) as stage:
+        write(*args, stage)
+
+
+def _write_files(files: dict, out_dir: str) -> None:
+    for n, content in files.items():
+        with open(os.path.join(out_dir, n), "wb") as f:
+            f.write(content)
+
+
+def _reproduction_writer(run, records, scaled, claims, traces, out_dir: str) -> None:
+    from dcjax.commands import reproduce as command
+
+    command.write_reproduction(out_dir, run, records, scaled, claims, traces)
+
+
+# A Result's writer is a partial of a module-level function (so that a Result pickles):
+# writer(f, *args) writes with f(*args, out_dir), staged(f, *args) into a folder replaced whole.
+writer = functools.partial
+
+
+def staged(write, *args):
+    return functools.partial(_staged, write, *args)
 
 
 def _config(config, kind: str) -> tuple[dict, str, str]:
@@ -102,19 +223,14 @@ def replay(config, *, progress: bool = False, max_memory_gb: float | None = None
     from dcjax.commands import replay as command
     from dcjax.commands.sizing import DEFAULT_MAX_MEMORY_GB
 
-    from dcjax.commands.outputs import replaced_folder
-
     raw, name, folder = _config(config, "replay")
     with jax.enable_x64(True):
         spec = command.parse_replay(raw, name=name, config_dir=folder)
         result, ordered = command.replay_flights(spec, progress,
                                                  max_memory_gb or DEFAULT_MAX_MEMORY_GB)
 
-    def write(out_dir):
-        with replaced_folder(out_dir) as stage:
-            command.write_outputs(spec, result, ordered, stage)
-
-    return Result("replay", Record.of(result), write)
+    return Result("replay", Record.of(result),
+                  staged(command.write_outputs, spec, result, ordered))
 
 
 def identify(config, *, progress: bool = False) -> Result:
@@ -141,7 +257,7 @@ def identify(config, *, progress: bool = False) -> Result:
         spec = command.parse_identify(raw, name=name, config_dir=folder)
         fit, result, plant = command.identify_fit(spec, progress)
     out = Result("identify", Record.of(result),
-                 lambda out_dir: command.write_outputs(spec, fit, result, plant, out_dir))
+                 writer(command.write_outputs, spec, fit, result, plant))
     out.data["vehicle"] = plant         # the identified Vehicle (None: no valid vehicle)
     return out
 
@@ -172,21 +288,15 @@ def tune(config, *, progress: bool = False) -> Result:
 
     raw, name, folder = _config(config, "tune")
     if tune_flights.is_flight_tune(raw):
-        from dcjax.commands.outputs import replaced_folder
-
         with jax.enable_x64(True):
             spec = tune_flights.parse_flight_tune(raw, name=name, config_dir=folder)
             result = tune_flights.tune_vehicle(spec, progress=progress)
-
-        def write(out_dir):
-            with replaced_folder(out_dir) as stage:
-                tune_flights.write_flight_tune(spec, result, stage)
-
-        return Result("tune", Record.of(result), write)
+        return Result("tune", Record.of(result),
+                      staged(tune_flights.write_flight_tune, spec, result))
     spec = command.parse_tune(raw, name=name, config_dir=folder)
     with _precision(spec.config.dtype):
         result = command.tune(spec, progress=progress)
-    return Result("tune", Record.of(result), lambda out: command.write_tune(result, out))
+    return Result("tune", Record.of(result), writer(command.write_tune, result))
 
 
 def margin(config=None, *, progress: bool = False, **keys) -> Result:
@@ -214,7 +324,7 @@ def margin(config=None, *, progress: bool = False, **keys) -> Result:
     spec = command.parse_margin(raw, name=name, config_dir=folder)
     with _precision(spec.config.dtype):
         result = command.run_margin(spec, None, progress=progress)
-    return Result("margin", Record.of(result), lambda out: command.write_margin(result, out))
+    return Result("margin", Record.of(result), writer(command.write_margin, result))
 
 
 def reproduce(*, duration: float = 10.0, delay_scales=(1, 2, 3, 4, 5, 6), vehicles=None,
@@ -243,8 +353,8 @@ def reproduce(*, duration: float = 10.0, delay_scales=(1, 2, 3, 4, 5, 6), vehicl
         config, tuple(delay_scales), progress, vehicles)
     data = {**run, "records": records, "delay_scale": scaled, "claims": claims,
             "table": command.results_table(records, claims, scaled)}
-    return Result("reproduce", Record.of(data), lambda out: command.write_reproduction(
-        out, run, records, scaled, claims, traces))
+    return Result("reproduce", Record.of(data),
+                  writer(_reproduction_writer, run, records, scaled, claims, traces))
 
 
 def sweep(config, *, progress: bool = False, chunk_size: int | None = None,
@@ -286,15 +396,7 @@ def sweep(config, *, progress: bool = False, chunk_size: int | None = None,
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 
-    def write(out_dir):
-        from dcjax.commands.outputs import replaced_folder
-
-        with replaced_folder(out_dir) as stage:
-            for n, content in files.items():
-                with open(os.path.join(stage, n), "wb") as f:
-                    f.write(content)
-
-    return Result("sweep", Record.of({"rows": rows, "meta": meta}), write)
+    return Result("sweep", Record.of({"rows": rows, "meta": meta}), staged(_write_files, files))
 
 
 def _number(text: str):

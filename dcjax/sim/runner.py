@@ -71,6 +71,9 @@ def configure_jax(devices: int | None = None, cache: bool = True) -> None:
         devices: the number of CPU devices (default: `os.cpu_count()`).
         cache: also keep compiled programs on disk (`enable_compilation_cache`).
 
+    Returns:
+        None: it changes this process's JAX settings.
+
     Warns when JAX has already computed something in this process with another device
     count: its devices and backend options are fixed from then on (restart the kernel and call
     this first).

@@ -3,7 +3,9 @@
 
 import json
 import os
+import pickle
 
+import numpy as np
 import pytest
 
 import dcjax
@@ -21,6 +23,21 @@ def test_sweep_returns_its_rows_and_writes_only_when_asked(tmp_path, monkeypatch
     result.write("out")
     assert {"results.csv", "meta.json"} <= set(os.listdir(tmp_path / "out"))
     assert json.loads((tmp_path / "out" / "meta.json").read_text())["rollouts"] == 2
+    # in a notebook: a one-line summary, the headline table, its fields listed, a DataFrame
+    assert repr(result) == f"<dcjax sweep result: rows [2 records], meta {{{len(result.meta)} keys}}>"
+    table = result._repr_markdown_()
+    assert " rmse_m " in table.splitlines()[2]           # the header row, after the summary
+    assert table.count("\n|") == 4          # header, rule and two rows
+    assert {"rows", "meta", "write", "to_pandas"} <= set(dir(result))
+    frame = result.to_pandas()
+    assert len(frame) == 2 and frame["rmse_m"].dtype == np.float32     # a float32 sweep
+    assert frame["rmse_m"].tolist() == pytest.approx([r.rmse_m for r in result.rows], rel=1e-6)
+    assert frame["diverged_at_s"].isna().all() and frame["diverged_at_s"].dtype.kind == "f"
+    again = pickle.loads(pickle.dumps(result))
+    assert again.rows == result.rows
+    again.write("again")
+    assert (tmp_path / "again" / "results.csv").read_bytes() == \
+        (tmp_path / "out" / "results.csv").read_bytes()
 
 
 def test_margin_returns_records_and_a_bad_config_is_one_error(tmp_path, monkeypatch):
