@@ -6,7 +6,7 @@ XLA's CPU backend runs each fusion as one kernel over the batch; an operation th
 fusions need is computed again inside each of them. So the number of operations inside the
 fusions of one position tick (the loop body, the attitude ticks it scans counted as often as they
 run) measures that recomputation, and it is deterministic for one jaxlib: the test
-`tests/sim/test_fusion_guard.py` holds it where `runner.FUSION_OPTIONS` put it, with no timing.
+`tests/sim/test_fusion_guard.py` holds it, with no timing.
 """
 
 from __future__ import annotations

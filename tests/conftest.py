@@ -13,9 +13,6 @@
   to build and to run); it builds a rollout program in ~60 % of the time (2.8 s against
   4.6-5.0 s for a 2 s Crazyflie Comb. DC batch at -O0, paired, the same RMSE to 16 digits),
   and the suite ran in 199 s instead of 360 s with it; where the jaxlib has it.
-- The CPU backend's fusion options that the CLI and `dcjax.configure_jax` set
-  (`runner.FUSION_OPTIONS`, where this jaxlib reads them), so that a test's rollout is the
-  command's rollout to the bit; they also build a rollout program ~10 % faster.
 - One persistent compilation cache for the whole run, shared with the CLI subprocesses that
   some tests start (through DCJAX_CACHE_DIR): a program compiled once — the same rollout for
   the same config and shapes, wherever it is built — is not compiled again within the run.
@@ -41,10 +38,7 @@ def _known(flag: str) -> bool:
 
 
 if "XLA_FLAGS" not in os.environ:   # the pytest process; its workers inherit the result
-    from dcjax.sim.runner import fusion_flag   # imports JAX without starting it
-
-    os.environ["XLA_FLAGS"] = " ".join([FLAGS, *(f for f in OPTIONAL_FLAGS if _known(f)),
-                                        fusion_flag()]).strip()
+    os.environ["XLA_FLAGS"] = " ".join([FLAGS, *(f for f in OPTIONAL_FLAGS if _known(f))])
 # Made once by the pytest process, which removes it at the end; its xdist workers and their
 # subprocesses inherit it.
 _OWNS_CACHE = "DCJAX_CACHE_DIR" not in os.environ

@@ -98,7 +98,10 @@ def _cmd_margin(args) -> int:
     if args.controllers:
         overrides["controllers"] = args.controllers.split(",")
     if args.paths:
-        overrides["trajectories"] = args.paths.split(",")
+        warnings.warn("--paths is deprecated and goes in the next release: use --trajectories",
+                      FutureWarning, stacklevel=2)
+    if args.trajectories or args.paths:
+        overrides["trajectories"] = (args.trajectories or args.paths).split(",")
     if args.margins:
         overrides["margins"] = args.margins.split(",")
     for key in ("budget_cm", "compensators", "duration", "delay_read"):
@@ -167,6 +170,15 @@ class _Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
+class _CommandParser(_Parser):
+    """A command's parser: it takes the global flags too (after the command's name), and so do
+    its own sub-commands (`dcjax log info FILE --no-cache`)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        _global_flags(self, defaults=False)
+
+
 def _at_least_one(text: str) -> int:
     try:
         value = int(text)
@@ -187,20 +199,28 @@ def _positive(text: str) -> float:
     return value
 
 
+def _global_flags(parser, defaults: bool) -> None:
+    """The flags every command takes, before or after its name (`dcjax --no-cache sweep x.toml`
+    and `dcjax sweep x.toml --no-cache` alike). A command's own copy has no defaults, so that
+    it overrides the top-level value only when given."""
+    keep = (lambda value: value) if defaults else (lambda value: argparse.SUPPRESS)
+    parser.add_argument("--devices", type=_at_least_one, default=keep(None),
+                        help="CPU devices to create (default: one per core)")
+    parser.add_argument("--no-cache", action="store_true", default=keep(False),
+                        help="disable JAX's persistent compilation cache")
+    parser.add_argument("--max-memory-gb", type=_positive, default=keep(8.0), metavar="GB",
+                        help="refuse a request whose estimated memory exceeds this "
+                             "(default 8; docs/errors.md)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="dcjax",
         description="JAX-vectorised multirotor simulator with actuation delays and first-order "
                     "delay compensation (O'Connell 2023, ch. 5).")
-    parser.add_argument("--devices", type=_at_least_one, default=None,
-                        help="CPU devices to create (default: one per core)")
-    parser.add_argument("--no-cache", action="store_true",
-                        help="disable JAX's persistent compilation cache")
-    parser.add_argument("--max-memory-gb", type=_positive, default=8.0, metavar="GB",
-                        help="refuse a request whose estimated memory exceeds this "
-                             "(default 8; docs/errors.md)")
+    _global_flags(parser, defaults=True)
     parser.add_argument("--version", action="version", version=f"dcjax {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_CommandParser)
 
     p = sub.add_parser("reproduce", help="run the chapter's experiment and check its claims")
     p.add_argument("--out", default="results/reproduce", help="output folder")
@@ -241,7 +261,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", action="append", metavar="NAME|FILE",
                    help="preset or vehicle file (repeatable; default: both presets)")
     p.add_argument("--controllers", default=None, help="comma-separated (default: all five)")
-    p.add_argument("--paths", default=None, help="comma-separated (default: circle,figure8)")
+    p.add_argument("--trajectories", default=None,
+                   help="comma-separated (default: circle,figure8)")
+    p.add_argument("--paths", default=None, help=argparse.SUPPRESS)   # deprecated spelling
     p.add_argument("--margins", default=None,
                    help="comma-separated of position_delay,mixer_delay,delay_scale (default all)")
     p.add_argument("--budget-cm", type=float, default=None, help="RMSE budget, cm (default 5)")

@@ -18,6 +18,7 @@ import functools
 import os
 import shutil
 import tempfile
+import warnings
 
 import jax
 
@@ -320,6 +321,10 @@ def margin(config=None, *, progress: bool = False, **keys) -> Result:
     from dcjax.commands import margin as command
 
     raw, name, folder = _config(config if config is not None else {}, "margin")
+    if "paths" in keys:
+        warnings.warn("margin(paths=...) is deprecated and goes in the next release: use "
+                      "trajectories=...", FutureWarning, stacklevel=2)
+        keys["trajectories"] = keys.pop("paths")
     raw.update(keys)
     spec = command.parse_margin(raw, name=name, config_dir=folder)
     with _precision(spec.config.dtype):

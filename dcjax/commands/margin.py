@@ -167,7 +167,7 @@ def margin_table(result: dict) -> str:
              "Δ_η margin (ms) | delay-scale margin |", "|---|---|---|---|---|---|---|"]
     groups = {}
     for r in result["records"]:
-        groups.setdefault((r["vehicle"], r["path"], r["controller"]), {})[r["margin"]] = r
+        groups.setdefault((r["vehicle"], r["trajectory"], r["controller"]), {})[r["margin"]] = r
     for (v, p, c), by_kind in groups.items():
         any_rec = next(iter(by_kind.values()))
         cells = [_cell(by_kind[k]) if k in by_kind else "" for k in KINDS]
@@ -187,7 +187,7 @@ def plot_margins(result: dict, out_file: str) -> None:
 
     recs = result["records"]
     kinds = [k for k in KINDS if any(r["margin"] == k for r in recs)]
-    groups = list(dict.fromkeys((r["vehicle"], r["path"]) for r in recs))
+    groups = list(dict.fromkeys((r["vehicle"], r["trajectory"]) for r in recs))
     ctrls = list(dict.fromkeys(r["controller"] for r in recs))
     fig, axes = plt.subplots(1, len(kinds), figsize=(5.5 * len(kinds), 4.2), squeeze=False)
     width = 0.8 / max(len(groups), 1)
@@ -196,7 +196,7 @@ def plot_margins(result: dict, out_file: str) -> None:
         for g, (v, p) in enumerate(groups):
             vals, nominal = [], None
             for c in ctrls:
-                r = next(r for r in recs if (r["vehicle"], r["path"], r["controller"],
+                r = next(r for r in recs if (r["vehicle"], r["trajectory"], r["controller"],
                                              r["margin"]) == (v, p, c, kind))
                 vals.append((r["value"] or 0.0) * scale)
                 nominal = r["nominal_value"] * scale

@@ -14,7 +14,7 @@ from dcjax.model.crazyflie_pid import CrazyfliePid
 from dcjax.model.trajectory import Trajectory, peak_thrust_to_weight
 from dcjax.model.vehicle import Vehicle
 from dcjax.sim import runner
-from dcjax.sim.clock import SimConfig, check_delays, check_precision
+from dcjax.sim.clock import SimConfig, capacities_for_all, check_delays, check_precision
 from dcjax.sim.closed_loop import Metrics, Trace
 from dcjax.sim.validation import (
     validate_controller,
@@ -58,6 +58,18 @@ def batch_summary(metrics: Metrics) -> dict:
             "p95_rmse_m": stat(lambda x: np.percentile(x, 95)), "max_rmse_m": stat(np.max)}
 
 
+def _config_for(vehicle, config: SimConfig | None) -> SimConfig:
+    """The given config, or (None) the defaults with ring buffers sized from the largest
+    delays of the vehicle or batch (an explicit config's capacities are checked, not grown)."""
+    if config is not None:
+        return config
+    delays = np.concatenate([np.ravel(np.asarray(vehicle.position_delay, np.float64)),
+                             np.ravel(np.asarray(vehicle.mixer_delay, np.float64))])
+    if not (isinstance(vehicle, Vehicle) and np.all(np.isfinite(delays)) and np.all(delays >= 0)):
+        return SimConfig()            # the checks that follow name what is wrong
+    return capacities_for_all(vehicle, SimConfig())
+
+
 def _validate(vehicle, ctrl, traj, config):
     if not isinstance(vehicle, Vehicle):
         raise DcjaxError(f"vehicle must be a dcjax.Vehicle, got {type(vehicle).__name__}")
@@ -91,7 +103,7 @@ def _numpy(tree):
 
 
 def simulate(vehicle: Vehicle, ctrl: Controller | CrazyfliePid | CrazyflieMellinger,
-             traj: Trajectory, config: SimConfig = SimConfig(),
+             traj: Trajectory, config: SimConfig | None = None,
              strict_feasibility: bool = False) -> Metrics:
     """Validate the inputs, then fly one rollout (jitted) and return its tracking metrics.
 
@@ -103,6 +115,8 @@ def simulate(vehicle: Vehicle, ctrl: Controller | CrazyfliePid | CrazyflieMellin
         traj: the reference (`dcjax.circle()`, `dcjax.figure_eight()`, `dcjax.hover()`, ...).
         config: static settings (horizon, physics step, integrator, dtype, ring-buffer
             capacities). A float64 config needs JAX's 64-bit mode on (else a `DcjaxError`).
+            Default: `SimConfig()` with its delay buffers sized to the vehicle's delays; a
+            config given is checked, and a delay beyond its buffers is refused.
         strict_feasibility: raise, instead of warning, when the reference needs more thrust
             than the vehicle has.
 
@@ -115,13 +129,14 @@ def simulate(vehicle: Vehicle, ctrl: Controller | CrazyfliePid | CrazyflieMellin
         DcjaxError: for a value out of range, a delay beyond the ring buffers, a loop period
             that is not a whole number of physics steps, or float64 without 64-bit mode.
     """
+    config = _config_for(vehicle, config)
     _validate(vehicle, ctrl, traj, config)
     check_feasible(vehicle, traj, config, strict_feasibility)
     return _numpy(runner.single_rollout_program(False)(vehicle, ctrl, traj, config=config))
 
 
 def simulate_trace(vehicle: Vehicle, ctrl: Controller | CrazyfliePid | CrazyflieMellinger,
-                   traj: Trajectory, config: SimConfig = SimConfig(),
+                   traj: Trajectory, config: SimConfig | None = None,
                    strict_feasibility: bool = False) -> tuple[Metrics, Trace]:
     """Like `simulate`, also returning the `Trace`: the state, the reference and the motor
     thrusts after every physics step, NumPy arrays of (steps, ...), for plots.
@@ -136,13 +151,14 @@ def simulate_trace(vehicle: Vehicle, ctrl: Controller | CrazyfliePid | Crazyflie
     Returns:
         (`Metrics`, `Trace`).
     """
+    config = _config_for(vehicle, config)
     _validate(vehicle, ctrl, traj, config)
     check_feasible(vehicle, traj, config, strict_feasibility)
     return _numpy(runner.single_rollout_program(True)(vehicle, ctrl, traj, config=config))
 
 
 def rollout_batch(vehicles: Vehicle, ctrls: Controller | CrazyfliePid | CrazyflieMellinger,
-                  trajs: Trajectory, config: SimConfig = SimConfig(), devices: list | None = None,
+                  trajs: Trajectory, config: SimConfig | None = None, devices: list | None = None,
                   chunk_size: int | None = None) -> Metrics:
     """Many rollouts in one compiled call: every leaf carries a leading batch axis (see `stack`).
 
@@ -155,7 +171,8 @@ def rollout_batch(vehicles: Vehicle, ctrls: Controller | CrazyfliePid | Crazyfli
         ctrls: stacked controllers of the same batch size; a leaf without the batch axis, or
             of another length, is a `DcjaxError` naming it.
         trajs: stacked trajectories of the same batch size.
-        config: static settings, shared by the batch.
+        config: static settings, shared by the batch (default: `SimConfig()` with its delay
+            buffers sized to the batch's largest delays).
         devices: the JAX devices to shard over (default: every local device).
         chunk_size: rollouts per compiled call (default: all in one).
 
@@ -163,5 +180,6 @@ def rollout_batch(vehicles: Vehicle, ctrls: Controller | CrazyfliePid | Crazyfli
         `Metrics` of NumPy arrays (n,), as `simulate` returns NumPy scalars.
     """
     _validate_values(vehicles, ctrls, trajs)
+    config = _config_for(vehicles, config)
     return runner.run_batch(vehicles, ctrls, trajs, config, devices=devices,
                             chunk_size=chunk_size)

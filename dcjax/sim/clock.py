@@ -198,6 +198,7 @@ class DelayLine:
     tick: float               # consumer tick, s
     ticks_per_slot: int       # consumer ticks per producer sample
     unit: str                 # what a consumer tick is called
+    slot_name: str            # the producer loop, whose samples the buffer's slots hold
 
 
 def delay_lines(vehicle, config: SimConfig) -> tuple[DelayLine, DelayLine]:
@@ -205,9 +206,9 @@ def delay_lines(vehicle, config: SimConfig) -> tuple[DelayLine, DelayLine]:
     step, stored per mixer tick)."""
     loops = loop_structure(vehicle, config)
     return (DelayLine("position_delay", "position_delay_capacity", loops.dt_attitude,
-                      loops.attitudes_per_position, "attitude ticks"),
+                      loops.attitudes_per_position, "attitude ticks", "position-loop"),
             DelayLine("mixer_delay", "mixer_delay_capacity", config.dt, loops.steps_per_mixer,
-                      "physics steps"))
+                      "physics steps", "mixer"))
 
 
 def has_flapping_moment(vehicle) -> bool:
@@ -246,8 +247,10 @@ def check_delays(vehicle, config: SimConfig) -> None:
             raise DcjaxError(
                 f"{line.name} = {worst:g} s is {worst / line.tick:g} {line.unit}, beyond the ring "
                 f"buffer (SimConfig.{line.capacity_field} = {cap} holds at most {most} "
-                f"{line.unit} = {most * line.tick:g} s); raise {line.capacity_field} to at "
-                f"least {capacity_for_ticks(worst / line.tick, line.ticks_per_slot)}")
+                f"{line.unit} = {most * line.tick:g} s); raise {line.capacity_field} (slots, one "
+                f"per {line.slot_name} sample) to at least "
+                f"{capacity_for_ticks(worst / line.tick, line.ticks_per_slot)}, or leave the "
+                f"config out of simulate/rollout_batch to size it from the delays")
 
 
 def with_plant_terms(vehicle, config: SimConfig) -> SimConfig:

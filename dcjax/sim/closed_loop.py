@@ -597,9 +597,44 @@ def stack(items):
 
     Args:
         items: a sequence of pytrees (vehicles, controllers, trajectories) whose leaves have
-            equal shapes.
+            equal shapes and whose static fields (a vehicle's name and loop rates, a
+            trajectory's kind) agree.
 
     Returns:
         One pytree of the same structure whose every leaf has a leading axis of len(items).
+
+    Raises:
+        DcjaxError: for an empty sequence, items of different kinds or static fields (a batch
+            shares one compiled program, so vehicles of different loop rates fly in separate
+            batches), or leaves of different shapes.
     """
+    from dcjax.errors import DcjaxError
+
+    items = list(items)
+    if not items:
+        raise DcjaxError("stack needs at least one item, got an empty sequence")
+    first = jax.tree_util.tree_structure(items[0])
+    for k, item in enumerate(items[1:], start=1):
+        other = jax.tree_util.tree_structure(item)
+        if other != first:
+            raise DcjaxError(
+                f"stack: item {k} differs from item 0 in its kind or static fields "
+                f"({_static_fields(item)} against {_static_fields(items[0])}); a batch shares one "
+                f"compiled program, so fly such items in separate batches")
+        shapes = [(jnp.shape(a), jnp.shape(b)) for a, b in
+                  zip(jax.tree.leaves(items[0]), jax.tree.leaves(item))]
+        if any(a != b for a, b in shapes):
+            a, b = next((a, b) for a, b in shapes if a != b)
+            raise DcjaxError(f"stack: item {k} has a leaf of shape {b} where item 0 has {a}")
     return jax.tree.map(lambda *xs: jnp.stack(xs), *items)
+
+
+def _static_fields(item) -> str:
+    """A pytree dataclass's static fields (plain Python strings and numbers, where its leaves
+    are arrays) as `Type(name=value, ...)`."""
+    if not dataclasses.is_dataclass(item):
+        return type(item).__name__
+    static = [f"{f.name}={getattr(item, f.name)!r}" for f in dataclasses.fields(item)
+              if isinstance(getattr(item, f.name), (str, int, float))
+              and not isinstance(getattr(item, f.name), bool)]
+    return f"{type(item).__name__}({', '.join(static)})"

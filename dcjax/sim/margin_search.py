@@ -194,7 +194,7 @@ def search_vehicle(spec: MarginSpec, vehicle: Vehicle, on_done=None, devices=Non
         low, step, n_steps = spec.lattices[r.kind]
         nk = nom_of[(r.controller, r.path)]
         records.append({
-            "vehicle": None, "controller": r.controller, "path": spec.paths[r.path].label,
+            "vehicle": None, "controller": r.controller, "trajectory": spec.paths[r.path].label,
             "margin": r.kind, "unit": UNITS[r.kind],
             "value": None if censored[k] == "below_range" else value(r, good[k]),
             "first_crossing": None if censored[k] == "above_range" else value(r, bad[k]),

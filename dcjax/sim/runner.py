@@ -20,46 +20,9 @@ from dcjax.sim.clock import SimConfig, check_delays, check_precision
 from dcjax.sim.closed_loop import rollout, rollout_positions, rollout_trace
 
 
-# XLA's CPU backend options that keep the closed loop's shared producers in one kernel. Without
-# them every consumer of a value the loop shares (a rotation, the rotor thrusts) recomputes it
-# inside its own fusion: multi-output fusion lets one kernel compute a producer and all of its
-# consumers (Comb. DC's compiled loop body: 5.8 k fused ops instead of 9.5 k, and +34-43 % of
-# the forward rate on jaxlib 0.10.1, docs/benchmarks.md); the byte threshold lets the unrolled
-# inner loops run in the caller's thread instead of as separately dispatched while loops.
-# jaxlib 0.12 has no multi-output fusion option any more; only what a jaxlib reads is set.
-FUSION_OPTIONS = ("xla_cpu_use_multi_output_fusion",
-                  "xla_cpu_small_while_loop_byte_threshold=1000000000")
-
-
-@functools.lru_cache(maxsize=None)
-def known_fusion_options() -> tuple[str, ...]:
-    """The `FUSION_OPTIONS` that the installed jaxlib's CPU backend reads: those whose name is
-    in its compiled library (a backend option is looked up by that name; one it lacks would be
-    ignored silently). Probed without starting JAX; () where the library is not found."""
-    import importlib.util
-    import mmap
-
-    spec = importlib.util.find_spec("jaxlib")
-    folder = os.path.dirname(spec.origin) if spec and spec.origin else ""
-    libraries = [os.path.join(folder, f) for f in (os.listdir(folder) if folder else ())
-                 if f.startswith("libjax_common")]
-    if not libraries:
-        return ()
-    with open(libraries[0], "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
-        return tuple(o for o in FUSION_OPTIONS if m.find(o.split("=")[0].encode()) >= 0)
-
-
-def fusion_flag() -> str:
-    """The XLA_FLAGS entry that sets this jaxlib's `known_fusion_options` ("" for none)."""
-    options = known_fusion_options()
-    return f"--xla_backend_extra_options={','.join(options)}" if options else ""
-
-
 def configure_jax(devices: int | None = None, cache: bool = True) -> None:
     """Set up JAX for this process before it is first used: `devices` CPU devices (default
-    one per core, so that sharded batches use every core), the CPU backend's fusion options
-    that the closed loop runs fastest with (`FUSION_OPTIONS`, where this jaxlib reads them, and
-    only where XLA_FLAGS sets no backend options of its own), multi-process initialisation when
+    one per core, so that sharded batches use every core), multi-process initialisation when
     DCJAX_COORDINATOR is set, and the persistent compilation cache (`enable_compilation_cache`)
     when `cache`.
 
@@ -75,16 +38,12 @@ def configure_jax(devices: int | None = None, cache: bool = True) -> None:
         None: it changes this process's JAX settings.
 
     Warns when JAX has already computed something in this process with another device
-    count: its devices and backend options are fixed from then on (restart the kernel and call
-    this first).
+    count: its devices are fixed from then on (restart the kernel and call this first).
     """
     n = devices or os.cpu_count() or 1
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_backend_extra_options" not in flags and fusion_flag():
-        os.environ["XLA_FLAGS"] = f"{flags} {fusion_flag()}".strip()
     try:
         jax.config.update("jax_num_cpu_devices", n)
-    except RuntimeError:              # the backend has started: devices and flags are fixed
+    except RuntimeError:              # the backend has started: its devices are fixed
         if len(jax.local_devices()) != n:
             warnings.warn(f"configure_jax came after JAX's first computation: this process "
                           f"keeps its {len(jax.local_devices())} device(s), not {n} (restart "

@@ -40,7 +40,7 @@ def test_rollouts_at_a_margin_are_within_budget_and_one_step_above_are_not(margi
     for rec in result["records"]:
         if rec["censored"] is not None:
             continue
-        row = Row(rec["controller"], [p.label for p in spec.paths].index(rec["path"]),
+        row = Row(rec["controller"], [p.label for p in spec.paths].index(rec["trajectory"]),
                   rec["margin"])
         rows += [row, row]
         values += [rec["value"], rec["value"] + rec["resolution"]]

@@ -162,3 +162,29 @@ def test_error_grows_smoothly_with_mixer_delay():
     steps = np.diff(rmse)
     assert np.all(steps > 0)
     assert np.max(steps) < 0.4 * (rmse[-1] - rmse[0])
+
+
+def test_a_batch_without_a_config_gets_buffers_for_its_largest_delay_and_a_given_one_is_checked():
+    """0-30 ms of Δ_η exceeds the default 8-slot buffer (13 steps): left out, the config grows
+    to fit and flies as the explicitly sized config does; given, it is refused in its units."""
+    veh = dcjax.crazyflie()
+    delays = [0.0, 0.012, 0.03]
+    vehicles = dcjax.stack([dataclasses.replace(veh, mixer_delay=jnp.float32(d))
+                            for d in delays])
+    ctrls = dcjax.stack([dcjax.comb_dc(veh)] * 3)
+    trajs = dcjax.stack([dcjax.figure_eight()] * 3)
+    sized = dcjax.rollout_batch(vehicles, ctrls, trajs)
+    given = dcjax.rollout_batch(vehicles, ctrls, trajs, SimConfig(mixer_delay_capacity=17))
+    np.testing.assert_array_equal(sized.rmse, given.rmse)
+    assert sized.rmse[2] > sized.rmse[0]
+    with pytest.raises(dcjax.DcjaxError, match=r"30 physics steps.*slots, one per mixer sample"
+                                               r"\) to at least 17"):
+        dcjax.rollout_batch(vehicles, ctrls, trajs, SimConfig())
+
+
+def test_stacking_vehicles_of_different_loop_rates_is_one_clear_error():
+    with pytest.raises(dcjax.DcjaxError, match=r"item 1 differs.*position_hz=50\.0.*separate "
+                                               r"batches"):
+        dcjax.stack([dcjax.crazyflie(), dcjax.intel_aero()])
+    with pytest.raises(dcjax.DcjaxError, match="empty"):
+        dcjax.stack([])
