@@ -37,7 +37,7 @@ from dcjax.sim.clock import SimConfig, check_delays
 from dcjax.sim.runner import configure_jax, enable_compilation_cache
 from dcjax.sim.closed_loop import Metrics, Trace, rollout, rollout_trace, stack
 
-__version__ = "0.8.0"   # CHANGELOG.md names each release
+__version__ = "0.9.0"   # CHANGELOG.md names each release
 
 __all__ = [
     "CONTROLLER_LABELS", "CONTROLLER_NAMES", "Controller", "batch_summary", "DcjaxError",

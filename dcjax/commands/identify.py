@@ -313,7 +313,7 @@ def _write_outputs(spec: IdentifySpec, fit: Fit, result: dict, plant, out_dir: s
     if plant is not None:
         atomic_write(os.path.join(out_dir, "plant.toml"),
                      f"# identified by dcjax identify ({spec.name}); see identify.json\n"
-                     + vehicle_toml(plant))
+                     + vehicle_toml(plant, fitted=spec.free))
     plot_surface(spec, fit.grid_delay, fit.grid_tau, fit.surface, fit.joint,
                  os.path.join(out_dir, "loss_surface.png"))
     plot_per_log(result, os.path.join(out_dir, "per_log.png"))

@@ -25,18 +25,18 @@ from dcjax.sim.clock import SimConfig, loop_structure
 # key → (unit, where it comes from), in the order a shown file lists them.
 FIELDS = {
     "name": ("", "label; a preset's name also picks its gain set (docs/model.md §4)"),
-    "mass": ("kg", "m, seed Table 5.1"),
-    "inertia": ("kg m²", "diag(Jx, Jy, Jz) in the body frame, seed Table 5.1"),
+    "mass": ("kg", "m, O'Connell 2023, Table 5.1"),
+    "inertia": ("kg m²", "diag(Jx, Jy, Jz) in the body frame, O'Connell 2023, Table 5.1"),
     "arm": ("m", "centre to rotor, X quad with rotors at ±45° (docs/model.md §1)"),
     "kappa": ("m", "rotor torque/thrust ratio κ of the allocation B (5.5)"),
     "thrust_to_weight": ("", "max total thrust / m|g|; rotor limit η_max = TW·m|g|/4 (§1)"),
-    "motor_gain": ("1/s", "first-order motor gain λ_η of (5.6), seed Table 5.1"),
-    "mixer_delay": ("s", "transport delay Δ_η from mixer to motors (5.6), Table 5.1"),
-    "position_delay": ("s", "transport delay Δ_f from position to attitude loop, Table 5.1"),
+    "motor_gain": ("1/s", "first-order motor gain λ_η of (5.6), O'Connell 2023, Table 5.1"),
+    "mixer_delay": ("s", "transport delay Δ_η from mixer to motors (5.6), O'Connell 2023, Table 5.1"),
+    "position_delay": ("s", "transport delay Δ_f from position to attitude loop, O'Connell 2023, Table 5.1"),
     "drag_coeff": ("N s/m", "linear drag f_A = -c·v of (5.3); 0 in the chapter"),
     "flapping_moment": ("N m per m/s", "moment c·(v_b × e_z) tilting away from the velocity "
                         "(docs/model.md §1); 0 in the chapter"),
-    "position_hz": ("Hz", "position-loop rate, seed Table 5.1 / Fig. 5.2"),
+    "position_hz": ("Hz", "position-loop rate, O'Connell 2023, Table 5.1 / Fig. 5.2"),
     "attitude_hz": ("Hz", "attitude-loop rate (computes ω_r)"),
     "mixer_hz": ("Hz", "rate loop + mixer rate (computes τ, u)"),
 }
@@ -110,11 +110,18 @@ def _number(x, dtype) -> str:
     return text if any(c in text for c in ".en") else text + ".0"
 
 
-def vehicle_toml(vehicle: Vehicle) -> str:
+# What an identification's free parameter sets in a vehicle file (the thrust scale sets the
+# thrust-to-weight ratio).
+FITTED_KEYS = {"thrust_scale": "thrust_to_weight"}
+
+
+def vehicle_toml(vehicle: Vehicle, fitted: tuple[str, ...] = ()) -> str:
     """Write a vehicle as a vehicle file.
 
     Args:
         vehicle: an unbatched `Vehicle`.
+        fitted: the keys an identification fitted (its `free` names): their comment names the
+            fit as their source instead of where the preset's value comes from.
 
     Returns:
         The TOML text: every key, with its unit and source as comments; `load_vehicle` reads
@@ -123,7 +130,10 @@ def vehicle_toml(vehicle: Vehicle) -> str:
     dtype = np.dtype(np.asarray(vehicle.mass).dtype)
     lines = [f"# dcjax vehicle file: {vehicle.name} (SI units; keys are make_vehicle's keywords).",
              "# Add base = \"crazyflie\" and delete the keys you keep from the preset."]
+    fitted_keys = {FITTED_KEYS.get(k, k) for k in fitted}
     for key, (unit, source) in FIELDS.items():
+        if key in fitted_keys:
+            source = source.split(",")[0].split(";")[0] + "; fitted by dcjax identify"
         value = getattr(vehicle, key)
         if key == "name":
             text = '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
