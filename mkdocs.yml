@@ -30,6 +30,9 @@ nav:
       - replay: notes/replay.md
       - benchmarks: notes/benchmarks.md
       - identify: notes/identify.md
+# mermaid from the site itself (docs/js/mermaid/NOTICE), so that diagrams render offline
+extra_javascript:
+  - js/mermaid/mermaid.min.js
 markdown_extensions:
   - tables
   - admonition
