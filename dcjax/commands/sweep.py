@@ -50,7 +50,15 @@ from dcjax.sim import runner
 from dcjax.sim.api import batch_summary
 from dcjax.sim.clock import loop_structure
 from dcjax.sim.closed_loop import Metrics
-from dcjax.sim.sweep_grid import AXES, Chunk, SweepSpec, build_batch, plan_chunks, sweep_config
+from dcjax.sim.sweep_grid import (
+    AXES,
+    Chunk,
+    SweepSpec,
+    build_batch,
+    chunk_rows,
+    plan_chunks,
+    sweep_config,
+)
 
 POSITIVE_AXES = {"delay_scale", "motor_gain", "comp_lambda_f_xy", "comp_lambda_f_z",
                  "comp_lambda_eta", "radius", "width", "period", "size_scale", "speed_scale"}
@@ -236,7 +244,7 @@ def run_sweep(spec: SweepSpec, out_dir: str, resume: bool = False, progress: boo
     bar = Progress(progress).bar(f"sweep {spec.name}", total=spec.n_rollouts, initial=sum(
         c.stop - c.start for c in chunks) - sum(c.stop - c.start for c in todo))
     programs, compile_s, t_start = set(), 0.0, time.perf_counter()
-    size = chunks[0].stop - chunks[0].start if chunks else 0
+    size = chunk_rows(spec, len(devices))
     try:
         for n_done, chunk in enumerate(todo):
             if stop_after_chunks is not None and n_done >= stop_after_chunks:

@@ -114,6 +114,23 @@ def padded_size(n: int, n_devices: int, at_least: int = 0) -> int:
     return -(-size // n_devices) * n_devices
 
 
+SMALLEST_BUCKET = 8     # rollouts per device
+
+
+def bucket_size(n: int, n_devices: int, cap: int) -> int:
+    """Rollouts per compiled call for a batch of n: the first size of the ladder 8, 16, 32, ...
+    rollouts per device at or above n, and never above `cap` (rounded up to the device count).
+
+    Batches of different sizes within one rung share one program: a sweep of 2 grid values
+    and one of 4 compile once between them. The padding flies at most twice the rows (a
+    compile costs seconds; 1 000 padded 10 s rollouts cost about 0.1 s here)."""
+    top = padded_size(cap, n_devices)
+    size = SMALLEST_BUCKET * n_devices
+    while size < n and size < top:
+        size *= 2
+    return min(size, top)
+
+
 def pad_rows(tree, size: int):
     """`tree` with its batch axis padded to `size` rows by repeating the last row (NumPy)."""
     def pad(x):

@@ -84,11 +84,16 @@ class Chunk:
     stop: int
 
 
+def chunk_rows(spec: SweepSpec, n_devices: int = 1) -> int:
+    """Rollouts per compiled call: each vehicle's rows up to `chunk_size`, padded to the
+    runner's bucket (`runner.bucket_size`), so sweeps of nearby lengths share a program."""
+    return runner.bucket_size(spec.n_rollouts // len(spec.vehicles), n_devices, spec.chunk_size)
+
+
 def plan_chunks(spec: SweepSpec, n_devices: int = 1) -> list[Chunk]:
-    """Fixed chunks (a multiple of the device count) that never cross a vehicle boundary; the
-    runner pads the last (or only, shorter) chunk of a vehicle to the same size."""
-    size = runner.padded_size(min(spec.chunk_size, spec.n_rollouts // len(spec.vehicles)),
-                              n_devices)
+    """Fixed chunks of at most `chunk_rows` rows that never cross a vehicle boundary; the
+    runner pads each to `chunk_rows` (the last, or only, shorter chunk of a vehicle)."""
+    size = chunk_rows(spec, n_devices)
     per_vehicle = spec.n_rollouts // len(spec.vehicles)
     chunks = []
     for k, vname in enumerate(spec.vehicles):

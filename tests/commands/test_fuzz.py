@@ -109,7 +109,7 @@ def test_fuzz_small_sweeps_raise_only_dcjax_errors_and_equal_single_rollouts(tmp
             rows = np.arange(chunk.start, chunk.stop)
             args, _, _ = sweep_mod.build_batch(spec, chunk.vehicle, rows)
             got = runner.run_batch(*args, spec.config, devices=devices,
-                                   pad_to=chunks[0].stop - chunks[0].start)
+                                   pad_to=sweep_mod.chunk_rows(spec, n_devices))
             single = jax.jit(dcjax.rollout, static_argnames="config")
             for k in range(len(rows)):
                 one = jax.tree.map(lambda x, k=k: x[k], args)

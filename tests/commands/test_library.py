@@ -51,3 +51,19 @@ def test_margin_returns_records_and_a_bad_config_is_one_error(tmp_path, monkeypa
         dcjax.margin(controlers=["comb_dc"])
     with pytest.raises(dcjax.DcjaxError, match="must be a TOML file's path or a dict"):
         dcjax.sweep(3)
+
+
+def test_sweeps_of_nearby_lengths_share_one_program(tmp_path, monkeypatch):
+    """2 and 5 grid values pad to the same bucket (8 rollouts per device): the second sweep
+    compiles nothing, and its rows are its own."""
+    monkeypatch.chdir(tmp_path)
+    config = {"name": "bucket", "vehicles": ["crazyflie"], "controllers": ["comb_dc"],
+              "trajectories": ["figure8"], "duration": 0.3,
+              "grid": {"mixer_delay": [0.002, 0.006]}}
+    first = dcjax.sweep(config)
+    config["grid"] = {"mixer_delay": [0.0, 0.002, 0.004, 0.006, 0.008]}
+    second = dcjax.sweep(config)
+    assert second.meta["xla_compilations"] == 0 and len(second.rows) == 5
+    by_delay = {r.plant_mixer_delay: r.rmse_m for r in second.rows}
+    for r in first.rows:
+        assert by_delay[r.plant_mixer_delay] == pytest.approx(r.rmse_m, rel=1e-6)
