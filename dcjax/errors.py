@@ -91,13 +91,17 @@ def check_whole_multiple(name: str, period: float, step: float, step_name: str) 
     return n
 
 
-def check_keys(where: str, given: Iterable[str], allowed: Iterable[str]) -> None:
-    """Refuse unknown keys, suggesting the closest allowed one."""
+def check_keys(where: str, given: Iterable[str], allowed: Iterable[str],
+               sections: dict | None = None) -> None:
+    """Refuse unknown keys: a key that belongs in one of `sections` ({table name: its keys})
+    is pointed there, any other gets the closest allowed key."""
     allowed = sorted(allowed)
     for key in given:
         if key not in allowed:
+            home = [name for name, keys in (sections or {}).items() if key in keys]
             close = difflib.get_close_matches(key, allowed, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
+            hint = (f"; it belongs in the [{home[0]}] table" if home
+                    else f"; did you mean {close[0]!r}?" if close else "")
             raise DcjaxError(
                 f"unknown key {key!r} in {where}{hint} Allowed keys: {', '.join(allowed)}"
             )

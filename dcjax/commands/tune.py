@@ -122,9 +122,14 @@ def _plants(raw_plant, base: Vehicle, seed: int) -> list:
             for i in range(n)]
 
 
+OPTIMIZER_DEFAULTS = {"name": "adam", "learning_rate": 0.1, "iterations": 60,
+                      "schedule": "cosine", "clip_norm": 1.0}
+OPTIMIZER_KEYS = set(OPTIMIZER_DEFAULTS)
+
+
 def parse_tune(raw: dict, name: str = "tune", config_dir: str = ".") -> TuneSpec:
     """Validate a tune config (a dict as read from TOML). Raises DcjaxError."""
-    check_keys("the tune config", raw, TOP_KEYS)
+    check_keys("the tune config", raw, TOP_KEYS, sections={"optimizer": OPTIMIZER_KEYS})
     vname, base = parse_vehicle("vehicle", raw.get("vehicle", "crazyflie"), config_dir)
     cname = check_choice("controller", raw.get("controller", "comb_dc"), tuple(TUNABLE))
     seed = parse_int("seed", raw.get("seed", 0))
@@ -143,8 +148,7 @@ def parse_tune(raw: dict, name: str = "tune", config_dir: str = ".") -> TuneSpec
         if not r.low < r.high:
             raise DcjaxError(f"bounds.{p}: low ({r.low:g}) must be < high ({r.high:g})")
         bounds[p] = (r.low, r.high)
-    opt = {"name": "adam", "learning_rate": 0.1, "iterations": 60, "schedule": "cosine",
-           "clip_norm": 1.0}
+    opt = dict(OPTIMIZER_DEFAULTS)
     opt_raw = raw.get("optimizer", {})
     check_keys("[optimizer]", opt_raw, opt)
     opt.update(opt_raw)

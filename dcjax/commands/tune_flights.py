@@ -84,9 +84,13 @@ NOT_TUNABLE = ("vbat", "battery_compensation", "ctrlMel.mass", "ctrlMel.massThru
 
 # ---- the config ---------------------------------------------------------------------------------
 
+OPTIMIZER_DEFAULTS = {"learning_rate": 0.05, "iterations": 30, "clip_norm": 1.0}
+
+
 def parse_flight_tune(raw: dict, name: str = "tune", config_dir: str = ".") -> FlightTuneSpec:
     """Validate a replay-objective tune config (a dict as read from TOML). Raises DcjaxError."""
-    check_keys("the tune config", raw, TOP_KEYS)
+    check_keys("the tune config", raw, TOP_KEYS,
+               sections={"optimizer": set(OPTIMIZER_DEFAULTS), "margin": MARGIN_KEYS})
     path = raw["replay"]
     if not isinstance(path, str):
         raise DcjaxError(f"replay must be the path of a replay config, got {show(path)}")
@@ -125,7 +129,7 @@ def parse_flight_tune(raw: dict, name: str = "tune", config_dir: str = ".") -> F
         raise DcjaxError(f"margin.front must be a list of floors (s), got {show(front)}")
     front = tuple(check_number(f"margin.front[{i}]", v, positive=True)
                   for i, v in enumerate(front))
-    opt = {"learning_rate": 0.05, "iterations": 30, "clip_norm": 1.0}
+    opt = dict(OPTIMIZER_DEFAULTS)
     opt_raw = raw.get("optimizer", {})
     check_keys("[optimizer]", opt_raw, opt)
     opt.update(opt_raw)

@@ -91,3 +91,12 @@ def test_provenance_block_is_complete():
 
 # ---- the runner -------------------------------------------------------------------------------------
 
+
+
+def test_a_key_of_a_table_given_at_the_top_level_is_pointed_to_its_table():
+    import dcjax
+
+    with pytest.raises(dcjax.DcjaxError, match=r"'iterations' .*belongs in the \[optimizer\]"):
+        dcjax.tune({"iterations": 5})
+    with pytest.raises(dcjax.DcjaxError, match=r"'controlers'.*did you mean 'controller'\?"):
+        dcjax.tune({"controlers": "comb_dc"})
