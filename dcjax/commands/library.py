@@ -76,14 +76,14 @@ class Result:
         return getattr(self.data, key)
 
     def __dir__(self):
-        return sorted({"command", "data", "write", "to_pandas", "table", *self.data})
+        return sorted({"command", "data", "write", "to_pandas", *self.data})
 
     def __repr__(self):
         fields = ", ".join(f"{k} {_size(v)}" for k, v in self.data.items()
                            if isinstance(v, (list, dict)))
         return f"<dcjax {self.command} result: {fields}>"
 
-    def table(self) -> list[dict]:
+    def _headline(self) -> list[dict]:
         """The headline table's rows (a list of records: a sweep's rows, a margin's records,
         a replay's flights, ...), [] when the command made none."""
         for key in HEADLINE_TABLES.get(self.command, ()):
@@ -93,7 +93,7 @@ class Result:
         return []
 
     def _repr_markdown_(self):
-        rows = self.table()
+        rows = self._headline()
         head = f"**dcjax {self.command}**: " + ", ".join(
             f"`{k}` {_size(v)}" for k, v in self.data.items() if isinstance(v, (list, dict)))
         if not rows:
@@ -114,7 +114,7 @@ class Result:
             import pandas as pd
         except ImportError:
             raise DcjaxError("to_pandas needs pandas: pip install pandas") from None
-        rows = self.table() if key is None else self.data.get(key)
+        rows = self._headline() if key is None else self.data.get(key)
         if not isinstance(rows, list):
             raise DcjaxError(f"to_pandas: {key!r} is not a list of records; lists: "
                              f"{sorted(k for k, v in self.data.items() if isinstance(v, list))}")

@@ -247,10 +247,9 @@ def check_delays(vehicle, config: SimConfig) -> None:
             raise DcjaxError(
                 f"{line.name} = {worst:g} s is {worst / line.tick:g} {line.unit}, beyond the ring "
                 f"buffer (SimConfig.{line.capacity_field} = {cap} holds at most {most} "
-                f"{line.unit} = {most * line.tick:g} s); raise {line.capacity_field} (slots, one "
-                f"per {line.slot_name} sample) to at least "
-                f"{capacity_for_ticks(worst / line.tick, line.ticks_per_slot)}, or leave the "
-                f"config out of simulate/rollout_batch to size it from the delays")
+                f"{line.unit} = {most * line.tick:g} s); raise {line.capacity_field} to at "
+                f"least {capacity_for_ticks(worst / line.tick, line.ticks_per_slot)} (slots, "
+                f"one per {line.slot_name} sample)")
 
 
 def with_plant_terms(vehicle, config: SimConfig) -> SimConfig:

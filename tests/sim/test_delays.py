@@ -177,8 +177,8 @@ def test_a_batch_without_a_config_gets_buffers_for_its_largest_delay_and_a_given
     given = dcjax.rollout_batch(vehicles, ctrls, trajs, SimConfig(mixer_delay_capacity=17))
     np.testing.assert_array_equal(sized.rmse, given.rmse)
     assert sized.rmse[2] > sized.rmse[0]
-    with pytest.raises(dcjax.DcjaxError, match=r"30 physics steps.*slots, one per mixer sample"
-                                               r"\) to at least 17"):
+    with pytest.raises(dcjax.DcjaxError,
+                       match=r"30 physics steps.*to at least 17 \(slots, one per mixer sample\)"):
         dcjax.rollout_batch(vehicles, ctrls, trajs, SimConfig())
 
 
