@@ -22,6 +22,9 @@ backend this measured +22 % on the whole closed loop against the same sum as a o
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 
 # A delay within this many ticks of a whole number of ticks is that whole number: float32
@@ -75,3 +78,32 @@ def delay_line_read(buffer, consumer_tick, delay, ticks_per_slot: int = 1):
     slots = jnp.arange(capacity)[:, None]
     weights = jnp.where(slots == newer, 1.0 - frac, 0.0) + jnp.where(slots == older, frac, 0.0)
     return jnp.sum(weights.astype(buffer.dtype) * buffer, axis=0)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
+def arrival_read(buffer, consumer_tick, delay_ticks, ticks_per_slot: int = 1):
+    """A sampling consumer's read of a delay of `delay_ticks` (float) consumer ticks: the
+    packet from its first tick at or after the arrival (`arrival_ticks`), exactly.
+
+    That value is piecewise constant in the delay, so its own derivative is 0 almost
+    everywhere; its derivative here is instead the interpolating read's (`split_delay`) at the
+    same delay: the difference of the two taps around it per tick. So a gradient in Δ_f says
+    which way the error moves while the rollout stays exact (at whole ticks, where the two reads
+    agree, it is the interpolating rollout's derivative from above).
+    """
+    return delay_line_read(buffer, consumer_tick, arrival_ticks(delay_ticks), ticks_per_slot)
+
+
+@arrival_read.defjvp
+def _arrival_read_jvp(ticks_per_slot, primals, tangents):
+    buffer, consumer_tick, delay_ticks = primals
+    d_buffer, _, d_delay = tangents
+    exact = arrival_ticks(delay_ticks)
+    value = delay_line_read(buffer, consumer_tick, exact, ticks_per_slot)
+    whole, _ = split_delay(delay_ticks)
+    zero = jnp.zeros_like(delay_ticks)
+    newer = delay_line_read(buffer, consumer_tick, (whole, zero), ticks_per_slot)
+    older = delay_line_read(buffer, consumer_tick, (whole + 1, zero), ticks_per_slot)
+    slope = older - newer                     # d/df of (1 - f)·newer + f·older
+    return value, (delay_line_read(d_buffer, consumer_tick, exact, ticks_per_slot)
+                   + slope * d_delay.astype(buffer.dtype))

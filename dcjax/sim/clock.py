@@ -12,8 +12,9 @@ Delay semantics (docs/model.md §3). A packet sent at t arrives at t + Δ.
   (for Δ_η) switch to a command at its arrival instant inside the physics step, solved exactly,
   so the rollout is continuous in Δ_η.
 - "interpolate": a fractional delay reads the linear blend of the two neighbouring taps. It is
-  a delay plus a smoothing filter; it exists for gradients with respect to Δ_f, which the exact
-  (piecewise-constant) read does not have.
+  a delay plus a smoothing filter, so the rollout itself is smooth in Δ_f. The exact read is
+  piecewise constant in Δ_f; its gradient there is the interpolating read's slope
+  (`dcjax.model.delay.arrival_read`).
 At whole ticks the two are identical.
 """
 

@@ -38,6 +38,7 @@ from dcjax.model.crazyflie_pid import (
     rate_torques,
 )
 from dcjax.model.delay import (
+    arrival_read,
     arrival_ticks,
     delay_line_prefill,
     delay_line_push,
@@ -198,6 +199,7 @@ class Constants:
     decays: tuple          # motors' switch_decays at s = 0, dt/2, dt (the RK4 stage times)
     delay_f: tuple         # Δ_f as the (whole, fraction) attitude ticks the read uses
     delay_eta: tuple       # Δ_η read of the command in effect after a step's switch, steps
+    ticks_f: jax.Array     # Δ_f in attitude ticks (the exact read's derivative needs it whole)
 
 
 jax.tree_util.register_dataclass(
@@ -225,7 +227,7 @@ def _constants(vehicle: Vehicle, config: SimConfig, loops) -> Constants:
         alloc=allocation_matrix(vehicle), alloc_inv=allocation_inverse(vehicle),
         eta_max=max_rotor_thrust(vehicle),
         decays=tuple(switch_decays(vehicle.motor_gain, s, switch_at) for s in (0.0, 0.5 * dt, dt)),
-        delay_f=delay_f, delay_eta=delay_eta)
+        delay_f=delay_f, delay_eta=delay_eta, ticks_f=ticks_f)
 
 
 def _initial_carry(config: SimConfig, loops, consts: Constants, body0, u0, history_f,
@@ -519,8 +521,13 @@ def _simulate(vehicle: Vehicle, ctrl, traj: Trajectory, config: SimConfig,
                             unroll=config.unroll_inner)
 
     def attitude_tick(c: Carry, _):
-        packet = delay_line_read(c.force_line, c.step // loops.steps_per_attitude,
-                                 consts.delay_f, loops.attitudes_per_position)
+        tick = c.step // loops.steps_per_attitude
+        if config.delay_read == "exact":    # exact, with the interpolating read's slope in Δ_f
+            packet = arrival_read(c.force_line, tick, consts.ticks_f,
+                                  loops.attitudes_per_position)
+        else:
+            packet = delay_line_read(c.force_line, tick, consts.delay_f,
+                                     loops.attitudes_per_position)
         command, attitude_state = law.attitude(ctrl, packet, c.body, c.attitude_state,
                                                loops.dt_attitude)
         c = dataclasses.replace(c, command=command, attitude_state=attitude_state)

@@ -188,3 +188,30 @@ def test_stacking_vehicles_of_different_loop_rates_is_one_clear_error():
         dcjax.stack([dcjax.crazyflie(), dcjax.intel_aero()])
     with pytest.raises(dcjax.DcjaxError, match="empty"):
         dcjax.stack([])
+
+
+def test_the_exact_reads_gradient_in_position_delay_is_the_interpolating_reads_slope():
+    """The exact read is piecewise constant in Δ_f; its derivative is the interpolating read's.
+    At a whole tick (10 ms = 5 attitude ticks) both rollouts are the same, so the exact
+    rollout's jvp and vjp equal the interpolating rollout's derivative from above: its jvp just
+    past the tick, and its one-sided differences (which converge to it: 2e-8 s gives ~3e-5)."""
+    with jax.enable_x64(True):
+        veh = jax.tree.map(lambda x: jnp.asarray(x, F64), dcjax.crazyflie())
+        ctrl, path = dcjax.comb_dc(veh), dcjax.figure_eight()
+        config = SimConfig(duration=2.0, dtype="float64")
+
+        def rmse(delay, read):
+            return dcjax.rollout(dataclasses.replace(veh, position_delay=delay), ctrl, path,
+                                 dataclasses.replace(config, delay_read=read)).rmse
+
+        d0 = 0.010
+        forward = jax.jit(jax.jacfwd(lambda d: rmse(d, "exact")))(d0)
+        reverse = jax.jit(jax.grad(lambda d: rmse(d, "exact")))(d0)
+        above = jax.jit(jax.jacfwd(lambda d: rmse(d, "interpolate")))(d0 + 1e-9)
+        interp = jax.jit(lambda d: rmse(d, "interpolate"))
+        one_sided = (interp(d0 + 2e-8) - interp(d0)) / 2e-8
+        inside = jax.jit(jax.jacfwd(lambda d: rmse(d, "exact")))(0.0113)   # between ticks
+    assert float(forward) != 0.0 and float(inside) != 0.0
+    np.testing.assert_allclose(reverse, forward, rtol=1e-10)
+    np.testing.assert_allclose(forward, above, rtol=1e-4)
+    np.testing.assert_allclose(forward, one_sided, rtol=1e-3)
