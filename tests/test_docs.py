@@ -150,3 +150,20 @@ def test_every_public_function_documents_its_arguments_and_what_it_returns():
             if _documented(obj, "returns") is None:
                 missing.append(f"{name}: no Returns")
     assert not missing, missing
+
+
+def test_every_page_mention_in_the_docs_is_a_link():
+    """`docs/model.md §3` in running text is a link on the site (code spans and blocks aside)."""
+    bare = []
+    for page in sorted((REPO / "docs").rglob("*.md")):
+        fence = False
+        for n, line in enumerate(page.read_text().splitlines(), 1):
+            if line.lstrip().startswith("```"):
+                fence = not fence
+            if fence:
+                continue
+            for m in re.finditer(r"docs/[a-z_/]+\.md", line):
+                before = line[:m.start()]
+                if not (before.endswith(("](", "[")) or before.count("`") % 2):
+                    bare.append(f"{page.relative_to(REPO)}:{n}: {m.group(0)}")
+    assert not bare, bare
