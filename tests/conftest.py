@@ -67,6 +67,7 @@ def pytest_sessionfinish(session, exitstatus):
 # order.
 HEAVIEST_FIRST = (
     "commands/test_tune_flights.py",   # 119 s
+    "test_single_purpose_examples.py", # 85
     "commands/test_sweep.py",          # 84
     "sysid/test_fit.py",               # 77
     "sim/test_baselines.py",           # 76

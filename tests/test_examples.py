@@ -43,3 +43,4 @@ def test_the_readmes_python_block_runs_top_to_bottom_in_a_fresh_process():
     assert lines[0].endswith(" cm") and "'diverged': 0" in lines[1], out.stdout
     assert float(lines[2]) != 0.0                      # the forward-mode gradient
     assert lines[3].startswith("<dcjax sweep result: rows [2 records]"), out.stdout
+

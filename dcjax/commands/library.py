@@ -166,6 +166,13 @@ def _staged(write, *args_and_out_dir) -> None:
         write(*args, stage)
 
 
+def _in_float64(write, *args) -> None:
+    """`write(*args)` in JAX's 64-bit mode, as the float64 command that made its data ran (a
+    writer may fly the model again for its plots)."""
+    with jax.enable_x64(True):
+        write(*args)
+
+
 def _write_files(files: dict, out_dir: str) -> None:
     for n, content in files.items():
         with open(os.path.join(out_dir, n), "wb") as f:
@@ -231,7 +238,7 @@ def replay(config, *, progress: bool = False, max_memory_gb: float | None = None
                                                  max_memory_gb or DEFAULT_MAX_MEMORY_GB)
 
     return Result("replay", Record.of(result),
-                  staged(command.write_outputs, spec, result, ordered))
+                  writer(_in_float64, _staged, command.write_outputs, spec, result, ordered))
 
 
 def identify(config, *, progress: bool = False) -> Result:
@@ -258,7 +265,7 @@ def identify(config, *, progress: bool = False) -> Result:
         spec = command.parse_identify(raw, name=name, config_dir=folder)
         fit, result, plant = command.identify_fit(spec, progress)
     out = Result("identify", Record.of(result),
-                 writer(command.write_outputs, spec, fit, result, plant))
+                 writer(_in_float64, command.write_outputs, spec, fit, result, plant))
     out.data["vehicle"] = plant         # the identified Vehicle (None: no valid vehicle)
     return out
 
@@ -293,7 +300,8 @@ def tune(config, *, progress: bool = False) -> Result:
             spec = tune_flights.parse_flight_tune(raw, name=name, config_dir=folder)
             result = tune_flights.tune_vehicle(spec, progress=progress)
         return Result("tune", Record.of(result),
-                      staged(tune_flights.write_flight_tune, spec, result))
+                      writer(_in_float64, _staged, tune_flights.write_flight_tune, spec,
+                             result))
     spec = command.parse_tune(raw, name=name, config_dir=folder)
     with _precision(spec.config.dtype):
         result = command.tune(spec, progress=progress)
