@@ -19,5 +19,5 @@ result = dcjax.tune({
 print("lead times, ms:", {k: round(v * 1e3, 1) for k, v in result.final_lead_times.items()})
 for split in ("train", "test"):
     print(f"{split} RMSE {result.initial_rmse_m[split] * 100:.2f} → "
-          f"{result.final_rmse_m[split] * 100:.2f} cm (the true plant's compensation: "
+          f"{result.final_rmse_m[split] * 100:.2f} cm (known-plant compensation: "
           f"{result.known_plant_rmse_m[split] * 100:.2f} cm)")

@@ -516,6 +516,6 @@ def run_tune_file(path: str, out_dir: str | None = None, progress: bool = True,
           f"{result['final_rmse_m']['train'] * 100:.3f} cm, held-out "
           f"{result['initial_rmse_m']['test'] * 100:.3f} → "
           f"{result['final_rmse_m']['test'] * 100:.3f} cm "
-          f"(true-plant compensation: {result['known_plant_rmse_m']['test'] * 100:.3f} cm) "
+          f"(known-plant compensation: {result['known_plant_rmse_m']['test'] * 100:.3f} cm) "
           f"in {result['wall_s']:.1f} s; wrote {out_dir}/")
     return result
