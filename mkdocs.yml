@@ -56,6 +56,7 @@ plugins:
             docstring_style: google
             docstring_options:
               warn_missing_types: false   # array-like arguments carry their units in the text
+              returns_multiple_items: false   # a Returns section is one item, as written
             show_source: false
             show_root_heading: true
             show_root_full_path: false

@@ -5,8 +5,10 @@ docstrings, the version is said one way, and no text speaks of the order the wor
 need nothing but the repository.
 """
 
+import os
 import pathlib
 import re
+import sys
 
 
 import dcjax
@@ -167,3 +169,18 @@ def test_every_page_mention_in_the_docs_is_a_link():
                 if not (before.endswith(("](", "[")) or before.count("`") % 2):
                     bare.append(f"{page.relative_to(REPO)}:{n}: {m.group(0)}")
     assert not bare, bare
+
+
+def test_the_api_page_renders_each_docstring_as_written(tmp_path):
+    """The built site: no docstring line turned into a block quote (a line starting with '>'),
+    and each Returns section one row (not one row per line that holds a colon)."""
+    import subprocess
+
+    built = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir",
+                            str(tmp_path / "site")], cwd=REPO, capture_output=True, text=True,
+                           env={**os.environ, "NO_MKDOCS_2_WARNING": "1"}, timeout=300)
+    assert built.returncode == 0, built.stderr[-2000:]
+    html = (tmp_path / "site" / "api" / "index.html").read_text()
+    assert "<blockquote>" not in html
+    tables = re.findall(r'doc-section-title">Returns:</span>(.*?)</table>', html, re.S)
+    assert tables and all(t.count('<tr class="doc-section-item">') == 1 for t in tables)

@@ -76,7 +76,8 @@ def make_vehicle(*, mass, inertia, arm, kappa, thrust_to_weight, motor_gain, mix
         inertia: kg m², the diagonal (3,) or a diagonal (3, 3) matrix.
         arm: m.
         kappa: m.
-        thrust_to_weight: > 1.
+        thrust_to_weight: the largest total thrust over the weight m|g|, greater than 1 (so
+            that it can hover).
         motor_gain: λ_η, 1/s.
         mixer_delay: Δ_η, s.
         position_delay: Δ_f, s.
