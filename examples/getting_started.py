@@ -62,9 +62,10 @@ def rmse_at(comp_delta_eta):
 
 
 at = np.float64(0.005)
-grad = float(jax.grad(rmse_at)(at))
+grad = float(jax.jit(jax.jacfwd(rmse_at))(at))    # forward mode, jitted: one compile
+value = jax.jit(rmse_at)
 h = 1e-5
-fd = float((rmse_at(at + h) - rmse_at(at - h)) / (2 * h))
+fd = float((value(at + h) - value(at - h)) / (2 * h))
 print(f"d RMSE / d Δ_η: {grad:.6f} (autodiff), {fd:.6f} (central differences)")
 assert abs(grad - fd) <= 1e-3 * abs(fd) + 1e-9
 

@@ -15,7 +15,7 @@ circle, figure8 = (os.path.join(data, f"nanobench_{n}_excerpt.csv")
 fit = dcjax.identify({
     "free": ["mixer_delay", "motor_gain", "thrust_scale", "flapping_moment", "drag_coeff"],
     "logs": {"train": [circle], "test": [figure8]}, "model": {"skip": 0.3},
-    "fit": {"steps": 10, "grid": {"mixer_delay": {"start": 0.0, "stop": 0.02, "num": 3},
+    "fit": {"steps": 5, "grid": {"mixer_delay": {"start": 0.0, "stop": 0.02, "num": 3},
                                   "motor_time_constant": [0.03, 0.06]}}})
 est = fit.estimates
 print(f"Δ_η {est.mixer_delay * 1e3:.1f} ms, 1/λ_η {1e3 / est.motor_gain:.1f} ms, thrust scale "

@@ -106,4 +106,4 @@ def _arrival_read_jvp(ticks_per_slot, primals, tangents):
     older = delay_line_read(buffer, consumer_tick, (whole + 1, zero), ticks_per_slot)
     slope = older - newer                     # d/df of (1 - f)·newer + f·older
     return value, (delay_line_read(d_buffer, consumer_tick, exact, ticks_per_slot)
-                   + slope * d_delay.astype(buffer.dtype))
+                   + slope * jnp.asarray(d_delay, buffer.dtype))

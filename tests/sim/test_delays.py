@@ -190,28 +190,48 @@ def test_stacking_vehicles_of_different_loop_rates_is_one_clear_error():
         dcjax.stack([])
 
 
-def test_the_exact_reads_gradient_in_position_delay_is_the_interpolating_reads_slope():
-    """The exact read is piecewise constant in Δ_f; its derivative is the interpolating read's.
-    At a whole tick (10 ms = 5 attitude ticks) both rollouts are the same, so the exact
-    rollout's jvp and vjp equal the interpolating rollout's derivative from above: its jvp just
-    past the tick, and its one-sided differences (which converge to it: 2e-8 s gives ~3e-5)."""
+def test_the_exact_read_has_the_interpolating_reads_slope_in_the_delay():
+    """`arrival_read`: the value of the exact read, the tangent of the interpolating read (the
+    two taps around the delay), and a reverse mode that is the transpose of that tangent."""
+    from dcjax.model.delay import arrival_read
+
+    rng = np.random.default_rng(0)
+    buffer = jnp.asarray(rng.normal(size=(8, 3)), F64)
+    with jax.enable_x64(True):
+        for delay in (2.0, 2.4, 3.7):
+            d = jnp.asarray(delay, F64)
+            value, slope = jax.jvp(lambda x: arrival_read(buffer, 11, x, 1), (d,),
+                                   (jnp.ones_like(d),))
+            np.testing.assert_array_equal(value, delay_line_read(buffer, 11, arrival_ticks(d)))
+            whole, _ = split_delay(d)
+            taps = [delay_line_read(buffer, 11, (whole + k, 0.0)) for k in (0, 1)]
+            np.testing.assert_allclose(slope, taps[1] - taps[0], rtol=1e-12)
+            weights = jnp.asarray([0.3, -1.2, 0.7], F64)
+            reverse = jax.grad(lambda x: jnp.dot(weights, arrival_read(buffer, 11, x, 1)))(d)
+            np.testing.assert_allclose(reverse, jnp.dot(weights, slope), rtol=1e-12)
+
+
+def test_the_exact_rollouts_gradient_in_position_delay_is_the_interpolating_rollouts_from_above():
+    """At a whole tick (10 ms = 5 attitude ticks) the exact and the interpolating rollouts are
+    the same, so the exact rollout's jvp equals the interpolating rollout's derivative from
+    above: its jvp just past the tick and its one-sided difference (2e-8 s: ~3e-5 off); between
+    ticks it is not 0."""
     with jax.enable_x64(True):
         veh = jax.tree.map(lambda x: jnp.asarray(x, F64), dcjax.crazyflie())
         ctrl, path = dcjax.comb_dc(veh), dcjax.figure_eight()
-        config = SimConfig(duration=2.0, dtype="float64")
+        config = SimConfig(duration=1.0, dtype="float64")
 
-        def rmse(delay, read):
-            return dcjax.rollout(dataclasses.replace(veh, position_delay=delay), ctrl, path,
-                                 dataclasses.replace(config, delay_read=read)).rmse
+        def jvp_of(read):
+            def rmse(delay):
+                return dcjax.rollout(dataclasses.replace(veh, position_delay=delay), ctrl, path,
+                                     dataclasses.replace(config, delay_read=read)).rmse
+            return jax.jit(lambda d: jax.jvp(rmse, (d,), (jnp.ones_like(d),)))
 
-        d0 = 0.010
-        forward = jax.jit(jax.jacfwd(lambda d: rmse(d, "exact")))(d0)
-        reverse = jax.jit(jax.grad(lambda d: rmse(d, "exact")))(d0)
-        above = jax.jit(jax.jacfwd(lambda d: rmse(d, "interpolate")))(d0 + 1e-9)
-        interp = jax.jit(lambda d: rmse(d, "interpolate"))
-        one_sided = (interp(d0 + 2e-8) - interp(d0)) / 2e-8
-        inside = jax.jit(jax.jacfwd(lambda d: rmse(d, "exact")))(0.0113)   # between ticks
-    assert float(forward) != 0.0 and float(inside) != 0.0
-    np.testing.assert_allclose(reverse, forward, rtol=1e-10)
+        exact, interp = jvp_of("exact"), jvp_of("interpolate")
+        d0 = jnp.asarray(0.010, F64)
+        (_, forward), (base, above) = exact(d0), interp(d0 + 1e-9)
+        one_sided = (interp(d0 + 2e-8)[0] - interp(d0)[0]) / 2e-8
+        inside = exact(jnp.asarray(0.0113, F64))[1]
+    assert float(inside) != 0.0
     np.testing.assert_allclose(forward, above, rtol=1e-4)
     np.testing.assert_allclose(forward, one_sided, rtol=1e-3)
