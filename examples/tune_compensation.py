@@ -14,7 +14,7 @@ result = dcjax.tune({
     "plant": {"delay_scale": 3.0},                 # Δ_f, Δ_η and 1/λ_η three times the preset's
     "train": {"trajectories": ["circle", "figure8"], "size_scale": [0.6], "speed_scale": [1.0]},
     "test": {"trajectories": ["figure8"], "size_scale": [0.75], "speed_scale": [0.9]},
-    "optimizer": {"learning_rate": 0.08, "iterations": 12},
+    "optimizer": {"learning_rate": 0.1, "iterations": 6},
 })
 print("lead times, ms:", {k: round(v * 1e3, 1) for k, v in result.final_lead_times.items()})
 for split in ("train", "test"):

@@ -29,11 +29,12 @@ def test_the_wheel_installs_and_runs_and_the_sdist_holds_the_walkthrough(tmp_pat
         assert f"{top}/{path}" in held, path
     # a fresh environment (the installed dependencies visible, nothing of the checkout)
     env_dir = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(env_dir)],
-                   check=True, timeout=120)
+    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip",
+                    str(env_dir)], check=True, timeout=120)
     python = env_dir / "bin" / "python"
-    subprocess.run([python, "-m", "pip", "install", "-q", "--no-deps", str(wheel)], check=True,
-                   capture_output=True, timeout=300)
+    subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "-q",
+                    "--no-deps", "--no-compile", str(wheel)], check=True, capture_output=True,
+                   timeout=300)
     where = subprocess.run([python, "-c", "import dcjax; print(dcjax.__file__)"],
                            capture_output=True, text=True, cwd=tmp_path, check=True)
     assert str(env_dir) in where.stdout, where.stdout
