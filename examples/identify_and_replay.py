@@ -1,8 +1,8 @@
 # %% [markdown]
 # # Identify a plant from logs, then re-fly a flight on it
-# Fit Δ_η, λ_η, the thrust scale, the flapping moment and drag to the 4 s NanoBench excerpt of a fast circle (shipped in
-# `tests/data`), score the fit on the figure-eight excerpt, and replay that flight with the
-# firmware's PID cascade on the plant just identified.
+# Fit Δ_η, λ_η, the thrust scale, the flapping moment and drag to the 4 s NanoBench excerpt
+# of a fast circle (shipped in `tests/data`), score the fit on the figure-eight excerpt, and
+# replay that flight with the firmware's PID cascade on the plant just identified.
 
 # %%
 import os

@@ -1,8 +1,9 @@
 # %% [markdown]
 # # The motors' step response with a transport delay
-# A rotor command steps from a quarter to full thrust at t = 0 and arrives Δ_η later (what the
-# delay line does); the first-order lag (5.6) follows it: η(t) = u + e^{-λ_η (t - Δ_η)}(η₀ - u),
-# solved exactly over each physics step with the simulator's own `motor_response`.
+# A rotor command steps from a quarter to full thrust at t = 0 and arrives Δ_η later (what
+# the delay line does); the first-order lag (5.6) follows it:
+# η(t) = u + e^{-λ_η (t - Δ_η)}(η₀ - u), solved exactly over each physics step with the
+# simulator's own `motor_response`.
 
 # %%
 import os

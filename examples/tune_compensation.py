@@ -11,7 +11,7 @@ dcjax.configure_jax()
 result = dcjax.tune({
     "vehicle": "crazyflie", "controller": "comb_dc", "duration": 4.2,
     "free": ["lead_f_xy", "lead_f_z", "lead_eta"],
-    "plant": {"delay_scale": 3.0},                 # Δ_f, Δ_η and 1/λ_η three times the preset's
+    "plant": {"delay_scale": 3.0},             # Δ_f, Δ_η and 1/λ_η three times the preset's
     "train": {"trajectories": ["circle", "figure8"], "size_scale": [0.6], "speed_scale": [1.0]},
     "test": {"trajectories": ["figure8"], "size_scale": [0.75], "speed_scale": [0.9]},
     "optimizer": {"learning_rate": 0.1, "iterations": 6},

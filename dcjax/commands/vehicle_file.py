@@ -31,8 +31,10 @@ FIELDS = {
     "kappa": ("m", "rotor torque/thrust ratio κ of the allocation B (5.5)"),
     "thrust_to_weight": ("", "max total thrust / m|g|; rotor limit η_max = TW·m|g|/4 (§1)"),
     "motor_gain": ("1/s", "first-order motor gain λ_η of (5.6), O'Connell 2023, Table 5.1"),
-    "mixer_delay": ("s", "transport delay Δ_η from mixer to motors (5.6), O'Connell 2023, Table 5.1"),
-    "position_delay": ("s", "transport delay Δ_f from position to attitude loop, O'Connell 2023, Table 5.1"),
+    "mixer_delay": ("s", "transport delay Δ_η from mixer to motors (5.6), "
+                    "O'Connell 2023, Table 5.1"),
+    "position_delay": ("s", "transport delay Δ_f from position to attitude loop, "
+                       "O'Connell 2023, Table 5.1"),
     "drag_coeff": ("N s/m", "linear drag f_A = -c·v of (5.3); 0 in the chapter"),
     "flapping_moment": ("N m per m/s", "moment c·(v_b × e_z) tilting away from the velocity "
                         "(docs/model.md §1); 0 in the chapter"),

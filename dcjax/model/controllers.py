@@ -1,4 +1,5 @@
-"""Controller parameters: the five controllers of O'Connell 2023, Table 5.2 as one law with switches.
+"""Controller parameters: the five controllers of O'Connell 2023, Table 5.2, as one law with
+switches.
 
 Every controller is the same pytree structure, so all five run side by side in one compiled
 program (stack them and vmap). The switches are array leaves:

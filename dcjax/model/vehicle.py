@@ -1,4 +1,5 @@
-"""Airframes: the physical parameters of O'Connell 2023, Table 5.1, the X-quad allocation (5.5), rotor limits.
+"""Airframes: the physical parameters of O'Connell 2023, Table 5.1, the X-quad allocation (5.5),
+rotor limits.
 
 Units are SI throughout. Rates are loop frequencies in Hz, kept as static metadata because they
 set the structure of the compiled program (how many physics steps per loop tick); everything a
@@ -168,7 +169,8 @@ def atypical_values(vehicle: Vehicle) -> list[str]:
     return out
 
 
-# The presets' make_vehicle keywords (O'Connell 2023, Table 5.1; arm and κ are choices, docs/model.md §1).
+# The presets' make_vehicle keywords (O'Connell 2023, Table 5.1; arm and κ are choices,
+# docs/model.md §1).
 PRESET_PARAMS = {
     "intel_aero": dict(mass=2.40, inertia=(3.60e-3, 3.60e-3, 7.20e-3), arm=0.30, kappa=0.006,
                        thrust_to_weight=1.43, motor_gain=50.0, mixer_delay=0.002,

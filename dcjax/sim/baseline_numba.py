@@ -1,9 +1,10 @@
 """dcjax's whole closed loop as a compiled numba program: the baseline a user would pick instead.
 
-Every controller of O'Connell 2023, Table 5.2 (the same switched law as `dcjax.model.controllers`), both presets,
-both delay semantics ("exact" and "interpolate"), the same ring buffers and the same RK4 with
-the motors' lag solved exactly inside the step. One rollout is plain scalar code (3-vectors are
-tuples, which LLVM keeps in registers); `numba.prange` runs rollouts in parallel over the cores.
+Every controller of O'Connell 2023, Table 5.2 (the same switched law as
+`dcjax.model.controllers`), both presets, both delay semantics ("exact" and "interpolate"), the
+same ring buffers and the same RK4 with the motors' lag solved exactly inside the step. One
+rollout is plain scalar code (3-vectors are tuples, which LLVM keeps in registers);
+`numba.prange` runs rollouts in parallel over the cores.
 float32 and float64 are separate compilations whose every constant has the program's dtype, so
 the float32 program really computes in float32 (a test reads numba's type map).
 

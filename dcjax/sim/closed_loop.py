@@ -1,7 +1,7 @@
 """The closed loop and the one place that owns time.
 
-A rollout is a nested `jax.lax.scan` that mirrors the loop rates of O'Connell 2023, Table 5.1: position
-ticks → attitude ticks → mixer (and rate-loop) ticks → physics steps. Each loop is
+A rollout is a nested `jax.lax.scan` that mirrors the loop rates of O'Connell 2023, Table 5.1:
+position ticks → attitude ticks → mixer (and rate-loop) ticks → physics steps. Each loop is
 sample-and-hold, so a slow loop computes only at its own rate. Within one instant the order is
 position → attitude → mixer → physics. The two transport delays are ring buffers in the carry:
 Δ_f on the attitude loop's input (in attitude ticks), Δ_η on the motors' input (in physics steps).

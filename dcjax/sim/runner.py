@@ -123,7 +123,7 @@ def bucket_size(n: int, n_devices: int, cap: int) -> int:
 
     Batches of different sizes within one rung share one program: a sweep of 2 grid values
     and one of 4 compile once between them. The padding flies at most twice the rows (a
-    compile costs seconds; 1 000 padded 10 s rollouts cost about 0.1 s here)."""
+    compile costs seconds; 1 000 padded 10 s rollouts cost about 1 s on 2 cores)."""
     top = padded_size(cap, n_devices)
     size = SMALLEST_BUCKET * n_devices
     while size < n and size < top:

@@ -24,7 +24,8 @@ def test_sweep_returns_its_rows_and_writes_only_when_asked(tmp_path, monkeypatch
     assert {"results.csv", "meta.json"} <= set(os.listdir(tmp_path / "out"))
     assert json.loads((tmp_path / "out" / "meta.json").read_text())["rollouts"] == 2
     # in a notebook: a one-line summary, the headline table, its fields listed, a DataFrame
-    assert repr(result) == f"<dcjax sweep result: rows [2 records], meta {{{len(result.meta)} keys}}>"
+    keys = len(result.meta)
+    assert repr(result) == f"<dcjax sweep result: rows [2 records], meta {{{keys} keys}}>"
     table = result._repr_markdown_()
     assert " rmse_m " in table.splitlines()[2]           # the header row, after the summary
     assert table.count("\n|") == 4          # header, rule and two rows
