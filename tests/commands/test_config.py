@@ -100,3 +100,18 @@ def test_a_key_of_a_table_given_at_the_top_level_is_pointed_to_its_table():
         dcjax.tune({"iterations": 5})
     with pytest.raises(dcjax.DcjaxError, match=r"'controlers'.*did you mean 'controller'\?"):
         dcjax.tune({"controlers": "comb_dc"})
+
+
+def test_global_flags_come_before_or_after_the_command_and_paths_still_reads_with_a_warning(
+        capsys):
+    from dcjax.commands.cli import build_parser, main
+
+    parser = build_parser()
+    after = parser.parse_args(["sweep", "x.toml", "--no-cache", "--devices", "1"])
+    before = parser.parse_args(["--no-cache", "--devices", "1", "sweep", "x.toml"])
+    plain = parser.parse_args(["sweep", "x.toml"])
+    assert (after.no_cache, after.devices) == (before.no_cache, before.devices) == (True, 1)
+    assert (plain.no_cache, plain.devices, plain.max_memory_gb) == (False, None, 8.0)
+    assert main(["margin", "--paths", "figure8", "--margins", "bogus"]) == 2
+    err = capsys.readouterr().err
+    assert "dcjax: warning: --paths is deprecated" in err and "use --trajectories" in err
