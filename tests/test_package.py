@@ -3,6 +3,7 @@ every module and installs into a fresh environment whose `dcjax` runs, and the s
 the configs, sweeps, test data with their licences, and docs."""
 
 import os
+import site
 import subprocess
 import sys
 import tarfile
@@ -27,11 +28,16 @@ def test_the_wheel_installs_and_runs_and_the_sdist_holds_the_walkthrough(tmp_pat
                  "tests/data/NANOBENCH_LICENSE", "tests/data/px4_sample_log_small.ulg",
                  "docs/index.md", "docs/js/mermaid/LICENSE", "CHANGELOG.md"):
         assert f"{top}/{path}" in held, path
-    # a fresh environment (the installed dependencies visible, nothing of the checkout)
+    # a fresh environment that sees this one's dependencies (its site folders as plain path
+    # entries, so this checkout's own editable install is not among them)
     env_dir = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip",
-                    str(env_dir)], check=True, timeout=120)
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(env_dir)], check=True,
+                   timeout=120)
     python = env_dir / "bin" / "python"
+    own_site = subprocess.run([python, "-c", "import site; print(site.getsitepackages()[0])"],
+                              capture_output=True, text=True, check=True).stdout.strip()
+    with open(os.path.join(own_site, "dependencies.pth"), "w") as f:
+        f.write("\n".join(site.getsitepackages()) + "\n")
     subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "-q",
                     "--no-deps", "--no-compile", str(wheel)], check=True, capture_output=True,
                    timeout=300)
