@@ -157,20 +157,24 @@ def _cell(value) -> str:
     return "" if value is None else str(value)
 
 
-def _staged(write, *args_and_out_dir) -> None:
-    """`write(*args, folder)` into a fresh folder that replaces out_dir whole once written."""
+def _write(write, args: tuple, staged: bool, float64: bool, out_dir: str) -> None:
+    """`write(*args, out_dir)`: into a fresh folder that replaces out_dir whole once written
+    when `staged`, and in JAX's 64-bit mode when `float64` (the precision the command ran in:
+    a writer may fly the model again for its plots)."""
     from dcjax.commands.outputs import replaced_folder
 
-    *args, out_dir = args_and_out_dir
-    with replaced_folder(out_dir) as stage:
-        write(*args, stage)
+    with jax.enable_x64(True) if float64 else contextlib.nullcontext():
+        if not staged:
+            write(*args, out_dir)
+            return
+        with replaced_folder(out_dir) as stage:
+            write(*args, stage)
 
 
-def _in_float64(write, *args) -> None:
-    """`write(*args)` in JAX's 64-bit mode, as the float64 command that made its data ran (a
-    writer may fly the model again for its plots)."""
-    with jax.enable_x64(True):
-        write(*args)
+def writer(write, *args, staged: bool = False, float64: bool = False):
+    """A Result's writer, `write(*args, out_dir)`: a partial of a module-level function, so
+    that a Result pickles."""
+    return functools.partial(_write, write, args, staged, float64)
 
 
 def _write_files(files: dict, out_dir: str) -> None:
@@ -183,15 +187,6 @@ def _reproduction_writer(run, records, scaled, claims, traces, out_dir: str) -> 
     from dcjax.commands import reproduce as command
 
     command.write_reproduction(out_dir, run, records, scaled, claims, traces)
-
-
-# A Result's writer is a partial of a module-level function (so that a Result pickles):
-# writer(f, *args) writes with f(*args, out_dir), staged(f, *args) into a folder replaced whole.
-writer = functools.partial
-
-
-def staged(write, *args):
-    return functools.partial(_staged, write, *args)
 
 
 def _config(config, kind: str) -> tuple[dict, str, str]:
@@ -238,7 +233,8 @@ def replay(config, *, progress: bool = False, max_memory_gb: float | None = None
                                                  max_memory_gb or DEFAULT_MAX_MEMORY_GB)
 
     return Result("replay", Record.of(result),
-                  writer(_in_float64, _staged, command.write_outputs, spec, result, ordered))
+                  writer(command.write_outputs, spec, result, ordered, staged=True,
+                         float64=True))
 
 
 def identify(config, *, progress: bool = False) -> Result:
@@ -265,7 +261,7 @@ def identify(config, *, progress: bool = False) -> Result:
         spec = command.parse_identify(raw, name=name, config_dir=folder)
         fit, result, plant = command.identify_fit(spec, progress)
     out = Result("identify", Record.of(result),
-                 writer(_in_float64, command.write_outputs, spec, fit, result, plant))
+                 writer(command.write_outputs, spec, fit, result, plant, float64=True))
     out.data["vehicle"] = plant         # the identified Vehicle (None: no valid vehicle)
     return out
 
@@ -300,8 +296,8 @@ def tune(config, *, progress: bool = False) -> Result:
             spec = tune_flights.parse_flight_tune(raw, name=name, config_dir=folder)
             result = tune_flights.tune_vehicle(spec, progress=progress)
         return Result("tune", Record.of(result),
-                      writer(_in_float64, _staged, tune_flights.write_flight_tune, spec,
-                             result))
+                      writer(tune_flights.write_flight_tune, spec, result, staged=True,
+                             float64=True))
     spec = command.parse_tune(raw, name=name, config_dir=folder)
     with _precision(spec.config.dtype):
         result = command.tune(spec, progress=progress)
@@ -409,7 +405,8 @@ def sweep(config, *, progress: bool = False, chunk_size: int | None = None,
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 
-    return Result("sweep", Record.of({"rows": rows, "meta": meta}), staged(_write_files, files))
+    return Result("sweep", Record.of({"rows": rows, "meta": meta}),
+                  writer(_write_files, files, staged=True))
 
 
 def _number(text: str):
